@@ -10,6 +10,12 @@
     qubic-cl run [config.toml]             simulate, then reconstruct
     qubic-cl spectra [config.toml]         NaMaster BB cross-spectra of the reconstructed
         maps and of their residuals (<out>/reconstruction → <out>/spectra)
+    qubic-cl fit [config.toml] --case N    the paper's case N (1-4): noise Monte-Carlo,
+        spectra, emcee posterior and Fisher sigma(r) (resumable; <out>/forecast/case<N>)
+    qubic-cl forecast [config.toml]        the four cases and the report
+        (<out>/forecast/report.md); --small: the built-in small configuration
+    qubic-cl noise [config.toml] --nrec 2 3 4 5   noise C(theta) and Stokes x sub-band
+        correlations from the noise Monte-Carlo (<out>/forecast/noise_nrec<n>)
 """
 from __future__ import annotations
 
@@ -43,6 +49,11 @@ def _devices(args):
 def _load_config(args):
     from .config import ConfigError, SimulationConfig
     d = {}
+    if getattr(args, "small", False):
+        if args.config:
+            raise ConfigError("give a config file or --small, not both")
+        from .analysis.forecast import small_config
+        d = small_config().to_dict()
     if args.config:
         path = Path(args.config)
         if not path.is_file():
@@ -73,12 +84,18 @@ def _load_config(args):
 
 def _init(args):
     from .config import SimulationConfig
+    from .io import save_text
     path = Path(args.path)
     if path.exists() and not args.force:
         print(f"error: {path} exists (use --force to overwrite)", file=sys.stderr)
         return 2
-    path.write_text(SimulationConfig().to_toml())
-    print(f"wrote the default configuration to {path}")
+    if args.small:
+        from .analysis.forecast import small_config
+        cfg, what = small_config(), "the small forecast configuration"
+    else:
+        cfg, what = SimulationConfig(), "the default configuration"
+    save_text(path, cfg.to_toml())
+    print(f"wrote {what} to {path}")
     return 0
 
 
@@ -262,6 +279,49 @@ def _spectra(args):
     return 0
 
 
+def _forecast(args):
+    """The four-case chain (``forecast``) or one case (``fit --case N``)."""
+    from .analysis.forecast import CASES, run_forecast
+    from .config import ConfigError
+    try:
+        cfg = _load_config(args)
+        cases = [args.case] if getattr(args, "case", None) else sorted(CASES)
+        if any(c not in CASES for c in cases):
+            raise ConfigError(f"--case: must be one of {sorted(CASES)} (got {args.case})")
+        out = Path(cfg.output) / "forecast"
+        print(f"qubic-cl {args.command}: case(s) {', '.join(map(str, cases))}, nside "
+              f"{cfg.nside}, {cfg.instrument.ndet} detectors/band x {cfg.pointing.npointings}"
+              f" pointings, {cfg.analysis.nreal} noise realisations, covariance "
+              f"'{cfg.analysis.covariance}' -> {out}")
+        results = run_forecast(cfg, cases, out, progress=not args.quiet)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print("sigma(r):")
+    for c, f in results.items():
+        print(f"  case {c} ({f['title']}): {f['sigma_r']:.4f} MCMC, {f['sigma_r_fisher']:.4f}"
+              f" Fisher, <r> = {f['posterior']['r']['mean']:+.4f} (paper {f['paper_sigma_r']})")
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+def _noise(args):
+    from .analysis.noise_study import noise_characterisation
+    from .config import ConfigError
+    try:
+        cfg = _load_config(args)
+        out = Path(cfg.output) / "forecast"
+        res = noise_characterisation(cfg, args.nrec, out, progress=not args.quiet)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print("wrote:")
+    for r in res.values():
+        for f in r["files"]:
+            print(f"  {f}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="qubic-cl", description="QUBIC spectral-imaging "
                                  "simulations with a matrix-free OpenCL acquisition operator")
@@ -270,6 +330,8 @@ def main(argv=None) -> int:
     i = sub.add_parser("init", help="write the default configuration to a TOML file")
     i.add_argument("path", nargs="?", default="qubic_cl.toml")
     i.add_argument("--force", action="store_true")
+    i.add_argument("--small", action="store_true",
+                   help="write the small forecast configuration instead of the default")
     s = sub.add_parser("simulate", help="simulate dual-band TOD (built-in default config "
                        "without a file)")
     s.add_argument("config", nargs="?", help="TOML configuration (see qubic-cl init)")
@@ -300,9 +362,29 @@ def main(argv=None) -> int:
     sp.add_argument("--input", help="reconstruction folder (default <out>/reconstruction)")
     sp.add_argument("--recout", help="output folder (default <out>/spectra)")
     sp.add_argument("--aposize", type=float, default=10.0, help="C1 apodisation [deg]")
+    for name, helptext in (("fit", "sigma(r) of one of the paper's four cases"),
+                           ("forecast", "sigma(r) of the paper's four cases and a report")):
+        f = sub.add_parser(name, help=helptext)
+        f.add_argument("config", nargs="?", help="TOML configuration (see qubic-cl init)")
+        f.add_argument("--small", action="store_true",
+                       help="the built-in small configuration (the four cases in minutes)")
+        f.add_argument("--set", action="append", metavar="KEY=VALUE")
+        f.add_argument("--out", help="output root (default: the config's 'output')")
+        f.add_argument("--quiet", action="store_true", help="no progress bars")
+        if name == "fit":
+            f.add_argument("--case", type=int, help="1, 2, 3 or 4 (default: all four)")
+    nz = sub.add_parser("noise", help="noise C(theta) and sub-band correlations (Monte-Carlo)")
+    nz.add_argument("config", nargs="?", help="TOML configuration (see qubic-cl init)")
+    nz.add_argument("--small", action="store_true", help="the built-in small configuration")
+    nz.add_argument("--nrec", type=int, nargs="+", default=[2, 3, 4, 5],
+                    help="maps per band to study (default 2 3 4 5)")
+    nz.add_argument("--set", action="append", metavar="KEY=VALUE")
+    nz.add_argument("--out", help="output root (default: the config's 'output')")
+    nz.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
-    return {"devices": _devices, "init": _init, "simulate": _simulate,
-            "reconstruct": _reconstruct, "run": _run, "spectra": _spectra}[args.command](args)
+    return {"noise": _noise, "devices": _devices, "init": _init, "simulate": _simulate,
+            "reconstruct": _reconstruct, "run": _run, "spectra": _spectra,
+            "fit": _forecast, "forecast": _forecast}[args.command](args)
 
 
 if __name__ == "__main__":

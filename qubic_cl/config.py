@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
-           "NoiseConfig", "MapMakingConfig", "SimulationConfig", "STRATEGIES"]
+           "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "SimulationConfig",
+           "STRATEGIES"]
 
 STRATEGIES = ("random", "repeat", "sweeping", "file")
 
@@ -214,8 +215,72 @@ class MapMakingConfig:
                  f"{p}.checkpoint_every", "must be an integer >= 1", self.checkpoint_every)
 
 
+COVARIANCES = ("mc", "knox")
+NOISE_COVARIANCES = ("full", "ell", "diag")
+PLANCK_CHANNELS = (30, 44, 70, 100, 143, 217, 353)
+
+
+@dataclass
+class AnalysisConfig:
+    """Spectra, likelihood and the four-case forecast (spec 8; decisions 8, 9).
+
+    Used by ``qubic-cl fit`` and ``qubic-cl forecast`` (``qubic_cl.analysis.forecast``).
+    """
+
+    nreal: int = 20               # noise Monte-Carlo realisations per nrec (PAPER-ERA n_real)
+    aposize: float = 10.0         # C1 apodisation of the patch mask [deg]
+    nlb: int = 30                 # bin width Delta_ell
+    lmin: float = 40.0            # smallest ell_eff kept
+    lmax: int = 0                 # end of the binned range (0: 2 nside)
+    planck_channels: list = field(default_factory=lambda: [100, 143, 217, 353])  # HFI maps of cases 3, 4 [GHz]
+    nrec_spectral_imaging: int = 2   # maps per physical band in case 4
+    covariance: str = "mc"        # mc: Monte-Carlo noise + sample variance (paper) | knox: analytic
+    noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)
+    sample_variance: bool = True
+    fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask (0.015: paper)
+    nwalkers: int = 32
+    nsteps: int = 3000
+    discard: int = 1000
+    thin: int = 1
+    seed: int = 11                # emcee seed
+
+    def validate(self, p="analysis"):
+        _require(isinstance(self.nreal, int) and self.nreal >= 2, f"{p}.nreal",
+                 "must be an integer >= 2", self.nreal)
+        _require(self.aposize >= 0, f"{p}.aposize", "must be >= 0 deg", self.aposize)
+        _require(isinstance(self.nlb, int) and self.nlb >= 1, f"{p}.nlb",
+                 "must be an integer >= 1", self.nlb)
+        _require(self.lmin >= 0, f"{p}.lmin", "must be >= 0", self.lmin)
+        _require(isinstance(self.lmax, int) and self.lmax >= 0, f"{p}.lmax",
+                 "must be an integer >= 0 (0: 2 nside)", self.lmax)
+        _require(isinstance(self.planck_channels, list) and len(self.planck_channels) >= 1
+                 and all(c in PLANCK_CHANNELS for c in self.planck_channels)
+                 and len(set(self.planck_channels)) == len(self.planck_channels),
+                 f"{p}.planck_channels", f"must be a non-empty list of distinct channels "
+                 f"among {list(PLANCK_CHANNELS)} GHz", self.planck_channels)
+        _require(isinstance(self.nrec_spectral_imaging, int)
+                 and 2 <= self.nrec_spectral_imaging <= 5, f"{p}.nrec_spectral_imaging",
+                 "must be an integer in [2, 5]", self.nrec_spectral_imaging)
+        _require(self.covariance in COVARIANCES, f"{p}.covariance",
+                 f"must be one of {COVARIANCES}", self.covariance)
+        _require(self.noise_covariance in NOISE_COVARIANCES, f"{p}.noise_covariance",
+                 f"must be one of {NOISE_COVARIANCES}", self.noise_covariance)
+        _require(0 <= self.fsky <= 1, f"{p}.fsky", "must be in [0, 1] (0: measured)",
+                 self.fsky)
+        _require(isinstance(self.nwalkers, int) and self.nwalkers >= 2, f"{p}.nwalkers",
+                 "must be an integer >= 2", self.nwalkers)
+        _require(isinstance(self.nsteps, int) and self.nsteps >= 2, f"{p}.nsteps",
+                 "must be an integer >= 2", self.nsteps)
+        _require(isinstance(self.discard, int) and 0 <= self.discard < self.nsteps,
+                 f"{p}.discard", f"must be an integer in [0, nsteps = {self.nsteps})",
+                 self.discard)
+        _require(isinstance(self.thin, int) and self.thin >= 1, f"{p}.thin",
+                 "must be an integer >= 1", self.thin)
+
+
 _SECTIONS = {"instrument": InstrumentConfig, "bands": BandConfig, "pointing": PointingConfig,
-             "sky": SkyConfig, "noise": NoiseConfig, "mapmaking": MapMakingConfig}
+             "sky": SkyConfig, "noise": NoiseConfig, "mapmaking": MapMakingConfig,
+             "analysis": AnalysisConfig}
 
 
 @dataclass
@@ -231,6 +296,7 @@ class SimulationConfig:
     sky: SkyConfig = field(default_factory=SkyConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     mapmaking: MapMakingConfig = field(default_factory=MapMakingConfig)
+    analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
 
     def validate(self):
         _require(isinstance(self.nside, int) and 1 <= self.nside <= 8192
@@ -246,6 +312,9 @@ class SimulationConfig:
                  f"must be a multiple of bands.nrec = {self.bands.nrec}", nsub_out)
         _require((m.rule_out or self.bands.rule) == "midpoint" or nsub_out >= 2,
                  "mapmaking.nsub_out", "must be >= 2 with the trapezoid rule", nsub_out)
+        a = self.analysis
+        _require(a.lmax <= 3 * self.nside - 1, "analysis.lmax",
+                 f"must be <= 3 nside - 1 = {3 * self.nside - 1}", a.lmax)
         return self
 
     # --- TOML ------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_writable", "save_npz", "save_map", "save_tod", "load_tod"]
+__all__ = ["check_writable", "save_npz", "save_text", "save_map", "save_tod", "load_tod"]
 
 
 def check_writable(paths, overwrite: bool = False):
@@ -39,6 +39,7 @@ def check_writable(paths, overwrite: bool = False):
 def _atomic(path: Path, write):
     """Call ``write(tmp)`` on a temporary name beside ``path``, then rename it to ``path``."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     # a unique name, created by the writer itself (so with the user's umask permissions)
     tmp = str(path.parent / f".{path.name}.{uuid.uuid4().hex}.part")
     try:
@@ -55,6 +56,14 @@ def save_npz(path, **arrays) -> Path:
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+    return _atomic(path, write)
+
+
+def save_text(path, text: str) -> Path:
+    """A UTF-8 text file (JSON, Markdown), written atomically."""
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
     return _atomic(path, write)
 
 

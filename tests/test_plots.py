@@ -209,3 +209,72 @@ def test_png_permissions_follow_umask(tmp_path):
     finally:
         os.umask(umask)
     assert p.stat().st_mode & 0o777 == 0o644
+
+
+# -------------------------------------------------------------------- triangle plot
+
+def chain(rng, nsamples=4000):
+    cov = np.array([[1e-4, 2e-3, -1e-4], [2e-3, 0.25, 0.01], [-1e-4, 0.01, 0.0025]])
+    return rng.multivariate_normal([0.01, 10.0, -0.42], cov, size=nsamples), cov
+
+
+def test_plot_triangle_three_parameters(tmp_path, rng):
+    x, cov = chain(rng)
+    path = plots.plot_triangle(tmp_path / "tri.png", x, ["r", "A_d", "alpha_d"],
+                               truths=[0.0, 10.0, None], fisher_cov=cov, title="chain")
+    img = check_png(path, tmp_path)
+    assert abs(img.shape[0] - img.shape[1]) < 0.2 * img.shape[1]   # a square grid
+    path.unlink()
+    # no truths, no Fisher; names outside the likelihood's kept as given
+    path = plots.plot_triangle(tmp_path / "plain.png", x, ["a", "b", "c"], bins=20)
+    check_png(path, tmp_path)
+
+
+def test_plot_triangle_one_parameter(tmp_path, rng):
+    x, cov = chain(rng)
+    for k, samples in enumerate((x[:, :1], x[:, 0])):   # (nsamples, 1) and (nsamples,)
+        path = plots.plot_triangle(tmp_path / f"one{k}.png", samples, ["r"],
+                                   truths=[0.0], fisher_cov=cov[:1, :1])
+        check_png(path, tmp_path)
+        path.unlink()
+    # a constant chain (degenerate histogram) still plots
+    path = plots.plot_triangle(tmp_path / "const.png", np.full((50, 1), 2.0), ["r"])
+    check_png(path, tmp_path)
+
+
+@pytest.mark.parametrize("names, shape, kwargs, match", [
+    (["r", "A_d"], (100, 3), {}, r"samples must be \(nsamples, nparams = 2\)"),
+    (["r", "A_d", "alpha_d", "beta_d"], (100, 3), {}, "nparams = 4"),
+    (["r", "A_d", "alpha_d"], (100,), {}, "samples must be"),
+    (["r", "A_d", "alpha_d"], (2, 100, 3), {}, "samples must be"),
+    ([], (100, 3), {}, "at least one"),
+    (["r", "A_d", "alpha_d"], (1, 3), {}, "at least 2 samples"),
+    (["r", "A_d", "alpha_d"], (100, 3), {"truths": [0.0, 1.0]}, "truths must have 3"),
+    (["r", "A_d", "alpha_d"], (100, 3), {"fisher_cov": np.eye(2)}, r"fisher_cov must be \(3, 3\)"),
+    (["r", "A_d", "alpha_d"], (100, 3), {"fisher_cov": np.diag([1.0, 0.0, 1.0])},
+     "diagonal"),
+    (["r", "A_d", "alpha_d"], (100, 3), {"fisher_cov": np.triu(np.ones((3, 3)))},
+     "not symmetric"),
+])
+def test_plot_triangle_rejects_bad_input(tmp_path, rng, names, shape, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        plots.plot_triangle(tmp_path / "bad.png", rng.normal(size=shape), names, **kwargs)
+    assert not (tmp_path / "bad.png").exists()
+
+
+def test_plot_triangle_rejects_non_finite_samples(tmp_path, rng):
+    x, _ = chain(rng, 100)
+    x[5, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        plots.plot_triangle(tmp_path / "bad.png", x, ["r", "A_d", "alpha_d"])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mass_levels_enclose_the_fractions():
+    h = np.exp(-0.5 * np.add.outer(np.linspace(-4, 4, 81) ** 2, np.linspace(-4, 4, 81) ** 2))
+    levels = plots._mass_levels(h, (0.954, 0.683))
+    assert len(levels) == 2 and levels[0] < levels[1]
+    for lev, frac in zip(levels, (0.954, 0.683)):
+        assert h[h >= lev].sum() / h.sum() == pytest.approx(frac, abs=0.01)
+    # a 2-d Gaussian's 68.3 % region is Δχ² = 2.30: the height there is exp(-1.15)
+    assert levels[1] == pytest.approx(np.exp(-1.15), rel=0.05)

@@ -70,7 +70,15 @@ class Parameter:
         if name not in PARAM_NAMES:
             raise ValueError(f"unknown parameter {name!r}; known: {', '.join(PARAM_NAMES)}")
         if isinstance(entry, Parameter):
-            return entry
+            if entry.name != name:
+                raise ValueError(f"{name}: given the Parameter of {entry.name!r}")
+            if entry.free and entry.value is not None:
+                raise ValueError(f"{name}: both fixed (value = {entry.value}) and free; a "
+                                 f"free parameter takes 'init' as its starting point")
+            if not entry.free and entry.value is None:
+                raise ValueError(f"{name}: fixed parameter without a 'value'")
+            return cls.from_entry(name, {k: v for k, v in entry.to_entry().items()
+                                         if v is not None})    # re-validated
         if not isinstance(entry, Mapping):          # a bare number: fixed at that value
             try:
                 return cls._fixed(name, float(entry))
@@ -82,7 +90,10 @@ class Parameter:
         has_prior = any(k in entry for k in _FREE_KEYS)
         free = entry.get("free")
         if free is None:
-            if ("value" in entry) == has_prior:
+            if "value" in entry and has_prior:
+                raise ValueError(f"{name}: both fixed ('value') and free (prior keys "
+                                 f"{sorted(set(entry) & _FREE_KEYS)}); keep one of them")
+            if not has_prior and "value" not in entry:
                 raise ValueError(f"{name}: say 'free': true (with a prior) or false "
                                  f"(with a 'value')")
             free = has_prior
@@ -269,6 +280,10 @@ def data_vector(signal_spectra, noise_spectra=None) -> np.ndarray:
         if n.shape[1] != d.size:
             raise ValueError(f"noise spectra length {n.shape[1]} != signal spectra length "
                              f"{d.size} (different binning or number of spectra?)")
+        s_shape, n_shape = np.shape(signal_spectra)[1:], np.shape(noise_spectra)[1:]
+        if len(s_shape) == len(n_shape) == 2 and s_shape != n_shape:
+            raise ValueError(f"noise spectra (nspec, nbins) = {n_shape} != signal spectra "
+                             f"{s_shape} (different binning or number of spectra?)")
         d = d - n.mean(axis=0)
     return d
 
@@ -312,6 +327,9 @@ def sample_variance_covariance(signal, ell_eff, delta_ell, fsky) -> np.ndarray:
     """
     ell = np.atleast_1d(np.asarray(ell_eff, float))
     nbins = len(ell)
+    if np.ndim(signal) == 1 and np.size(signal) % nbins:
+        raise ValueError(f"signal: {np.size(signal)} values is not a multiple of nbins = "
+                         f"{nbins} = len(ell_eff) (mismatched binning?)")
     D = np.asarray(signal, float).reshape(-1, nbins) if np.ndim(signal) == 1 else \
         np.asarray(signal, float)
     if D.ndim != 2 or D.shape[1] != nbins:
@@ -324,7 +342,11 @@ def sample_variance_covariance(signal, ell_eff, delta_ell, fsky) -> np.ndarray:
         fsky = effective_fsky(fsky)
     if not 0 < fsky <= 1:
         raise ValueError(f"fsky must be in (0, 1] (got {fsky})")
-    dl = np.broadcast_to(np.asarray(delta_ell, float), ell.shape)
+    try:
+        dl = np.broadcast_to(np.asarray(delta_ell, float), ell.shape)
+    except ValueError:
+        raise ValueError(f"delta_ell: need a scalar or ({nbins},) like ell_eff (got shape "
+                         f"{np.shape(delta_ell)})") from None
     full = np.empty((nmaps, nmaps, nbins))                 # symmetric D^{ij}
     i, j = np.triu_indices(nmaps)
     full[i, j] = D
@@ -344,25 +366,44 @@ def covariance(noise_spectra, signal=None, *, ell_eff=None, delta_ell=30.0, fsky
     """Total covariance: ``noise_covariance(noise_spectra, mode)`` plus, if ``signal``
     (nspec, nbins) is given, ``sample_variance_covariance(signal, ell_eff, delta_ell,
     fsky)`` (fsky required: the measured effective fsky, a mask, or ``PAPER_FSKY``).
-    Checked positive definite (``cholesky``)."""
-    cov = noise_covariance(noise_spectra, mode)
-    nreal = len(np.asarray(noise_spectra))
+    Checked positive definite (``cholesky``); the shapes of the inputs are checked before
+    any computation."""
+    x = np.asarray(noise_spectra, float)
+    nreal = len(x) if x.ndim else 0
+    sv = None
     if signal is not None:
         if ell_eff is None or fsky is None:
             raise ValueError("sample variance needs ell_eff and fsky (the measured "
                              "effective fsky of the apodised mask, or PAPER_FSKY = 0.015)")
+        nb = np.size(ell_eff)
+        if x.ndim == 3 and x.shape[2] != nb:
+            raise ValueError(f"ell_eff has {nb} bins but the noise spectra {x.shape[2]} "
+                             f"(mismatched binning)")
+        if x.ndim == 3 and np.ndim(signal) == 2 and np.shape(signal) != x.shape[1:]:
+            raise ValueError(f"signal spectra (nspec, nbins) = {np.shape(signal)} != noise "
+                             f"spectra {x.shape[1:]} (different binning or spectra?)")
         sv = sample_variance_covariance(signal, ell_eff, delta_ell, fsky)
-        if sv.shape != cov.shape:
+        n = int(np.prod(x.shape[1:])) if x.ndim in (2, 3) else None
+        if n is not None and sv.shape[0] != n:
             raise ValueError(f"signal spectra give a {sv.shape[0]}-vector, noise spectra a "
-                             f"{cov.shape[0]}-vector (different binning or spectra?)")
+                             f"{n}-vector (different binning or spectra?)")
+    cov = noise_covariance(x, mode)
+    if sv is not None:
         cov = cov + sv
     cholesky(cov, nreal=nreal if mode == "full" else None)
     return cov
 
 
+#: A Cholesky pivot L_kk² below this fraction of C_kk means element k is (to rounding) a
+#: linear combination of the previous ones: C is singular although the factorisation
+#: succeeded (a rank-deficient C passes about half the time, with pivots ~1e-16).
+_PIVOT_RTOL = 1e-12
+
+
 def cholesky(cov, nreal: int | None = None) -> np.ndarray:
     """Lower Cholesky factor of a symmetric positive-definite covariance; ValueError (with
-    the reason and advice) if it is not square, finite, symmetric or positive definite."""
+    the reason and advice) if it is not square, finite, symmetric or positive definite
+    (including numerically singular: a relative pivot L_kk² / C_kk < 1e-12)."""
     c = np.asarray(cov, float)
     if c.ndim != 2 or c.shape[0] != c.shape[1]:
         raise ValueError(f"covariance: need a square matrix (got shape {c.shape})")
@@ -372,20 +413,27 @@ def cholesky(cov, nreal: int | None = None) -> np.ndarray:
     if np.max(np.abs(c - c.T)) > 1e-10 * scale:
         raise ValueError("covariance: not symmetric")
     n = len(c)
+    advice = ("a Monte-Carlo covariance from nreal realisations has rank ≤ nreal − 1: "
+              "use nreal well above the vector size, mode='ell' or 'diag', or fewer "
+              "bins/spectra; duplicated maps or spectra also make it singular")
+    if nreal is not None and nreal - 1 < n:
+        advice = (f"only {nreal} realisations for a {n}-element vector (rank ≤ "
+                  f"{nreal - 1} < {n}): use nreal ≫ {n}, mode='ell' or 'diag', or fewer "
+                  f"bins/spectra")
     try:
-        return scipy.linalg.cholesky(c, lower=True, check_finite=False)
+        L = scipy.linalg.cholesky(c, lower=True, check_finite=False)
     except np.linalg.LinAlgError:
         ev = np.linalg.eigvalsh(c)
-        advice = ("a Monte-Carlo covariance from nreal realisations has rank ≤ nreal − 1: "
-                  "use nreal well above the vector size, mode='ell' or 'diag', or fewer "
-                  "bins/spectra")
-        if nreal is not None and nreal - 1 < n:
-            advice = (f"only {nreal} realisations for a {n}-element vector (rank ≤ "
-                      f"{nreal - 1} < {n}): use nreal ≫ {n}, mode='ell' or 'diag', or fewer "
-                      f"bins/spectra")
         raise ValueError(f"covariance ({n}×{n}) is not positive definite: Cholesky failed; "
                          f"eigenvalues in [{ev[0]:.3g}, {ev[-1]:.3g}], "
                          f"{int(np.sum(ev <= 0))} ≤ 0. {advice}") from None
+    pivot = np.diag(L) ** 2 / np.diag(c)
+    k = int(np.argmin(pivot))
+    if pivot[k] < _PIVOT_RTOL:
+        raise ValueError(f"covariance ({n}×{n}) is not positive definite (numerically "
+                         f"singular): element {k} is a linear combination of the previous "
+                         f"ones to a relative {pivot[k]:.2g}. {advice}")
+    return L
 
 
 def _check_sizes(data_size, cov_shape, model):

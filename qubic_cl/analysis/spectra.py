@@ -97,6 +97,8 @@ def effective_fsky(mask) -> float:
     w2²/w4 would be smaller for an apodised mask. Used as the sample-variance f_sky of
     the likelihood by default (README decision 9)."""
     m = np.asarray(mask, dtype=np.float64)
+    if not np.all(np.isfinite(m)):
+        raise ValueError("mask: non-finite values (NaN or inf)")
     if m.size == 0 or m.max() <= 0:
         raise ValueError("mask: the mask has no pixels")
     return float(np.sum(m / m.max()) / m.size)
@@ -226,6 +228,9 @@ class CrossSpectra:
             self.nside = hp.npix2nside(mask.size)
         except ValueError:
             raise ValueError(f"mask has {mask.size} pixels, not a valid HEALPix size") from None
+        if not np.all(np.isfinite(mask)) or np.any(mask < 0):
+            raise ValueError("mask: values must be finite and >= 0 (an apodised mask "
+                             "from make_mask)")
         if not np.any(mask > 0):
             raise ValueError("mask: the mask has no pixels")
         if not isinstance(binning, Binning):

@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from qubic_cl.analysis.likelihood import (PAPER_FSKY, GaussianLikelihood, ParameterSet,
-                                          cholesky, covariance, data_vector, fisher,
-                                          noise_covariance, sample,
+from qubic_cl.analysis import likelihood as _lik
+from qubic_cl.analysis.likelihood import (PAPER_FSKY, GaussianLikelihood, Parameter,
+                                          ParameterSet, cholesky, covariance, data_vector,
+                                          fisher, noise_covariance, sample,
                                           sample_variance_covariance, upper_triangle)
 from qubic_cl.analysis.model import (PARAM_NAMES, SkyModel, reference_ell_eff,
                                      tophat_windows)
@@ -292,3 +293,150 @@ def test_mcmc_unbiased_and_matches_fisher(model, cov):
     assert abs(bias) < 2 * sigma_f / np.sqrt(nreal)
     assert abs(stds.mean() / sigma_f - 1) < 0.2
     assert np.all(np.abs(stds / sigma_f - 1) < 0.2)
+
+
+# --- bad input (analysis acceptance): each a clear ValueError before any long computation
+_U = {"prior": "uniform", "min": -1, "max": 1}
+
+
+@pytest.mark.parametrize("entry, match", [
+    ({"free": True, "value": 0.0, **_U}, r"r: both fixed \('value'\) and free"),
+    ({"free": True, "value": 0.0}, r"r: both fixed \('value'\) and free"),
+    ({"value": 0.0, **_U}, r"r: both fixed \('value'\) and free \(prior keys"),
+    ({"value": 0.0, "init": 0.1}, r"r: both fixed \('value'\) and free"),
+    ({"free": False, "value": 0.0, **_U}, r"r: fixed \('free': false\) but given prior keys"),
+    (Parameter("r", True, value=0.0, prior="uniform", min=-1, max=1), "r: both fixed"),
+    (Parameter("r", False), "r: fixed parameter without a 'value'"),
+    (Parameter("A_d", False, value=1.0), "r: given the Parameter of 'A_d'"),
+    (Parameter("r", True), "r: free parameter needs 'prior'"),
+], ids=["free+value+prior", "free+value", "value+prior", "value+init", "fixed+prior",
+        "Parameter-both", "Parameter-novalue", "Parameter-name", "Parameter-noprior"])
+def test_parameter_both_fixed_and_free(entry, match):
+    with pytest.raises(ValueError, match=match):
+        ParameterSet({**CFG, "r": entry})
+
+
+def test_parameter_objects_are_revalidated_and_kept():
+    p = Parameter("r", True, prior="uniform", min=-1.0, max=1.0)   # init, width defaulted
+    ps = ParameterSet({**CFG, "r": p})
+    assert ps.params["r"].init == 0.0 and ps.params["r"].init_width == pytest.approx(0.02)
+    assert ParameterSet(ps).to_dict() == ps.to_dict()
+
+
+def _noise(nreal, shape, seed=0):
+    return np.random.default_rng(seed).standard_normal((nreal,) + shape)
+
+
+# each case: (callable of (model, cov), message)
+MISMATCHED_BINNING = {
+    "data_vector nbins": (lambda m, c: data_vector(np.zeros((3, 6, 10)), np.zeros((3, 6, 8))),
+                          "noise spectra length 48 != signal spectra length 60"),
+    "data_vector same size": (lambda m, c: data_vector(np.zeros((3, 6, 10)),
+                                                       np.zeros((3, 3, 20))),
+                              r"noise spectra \(nspec, nbins\) = \(3, 20\) != signal "
+                              r"spectra \(6, 10\)"),
+    "likelihood data 2-d": (lambda m, c: GaussianLikelihood(np.zeros((6, 8)), c, m, CFG),
+                            r"data: shape \(6, 8\) but the model gives \(6, 10\)"),
+    "likelihood data 1-d": (lambda m, c: GaussianLikelihood(np.zeros(48), c, m, CFG),
+                            "data vector has 48 elements but the covariance is 60×60"),
+    "likelihood model": (lambda m, c: GaussianLikelihood(np.zeros(60), c,
+                                                         SkyModel(NUS, ELL[:8]), CFG),
+                         "model gives 6 spectra × 8 bins = 48 elements but the "
+                         "covariance is 60×60"),
+    "likelihood maps": (lambda m, c: GaussianLikelihood(np.zeros(60), c,
+                                                        SkyModel(NUS[:2], ELL), CFG),
+                        "model gives 3 spectra × 10 bins"),
+    "fisher model": (lambda m, c: fisher(SkyModel(NUS, ELL[:8]), CFG, c),
+                     "mismatched binning"),
+    "sample model": (lambda m, c: sample(np.zeros(60), c, SkyModel(NUS, ELL[:8]), CFG),
+                     "mismatched binning"),
+    "covariance ell_eff": (lambda m, c: covariance(_noise(100, (6, 10)), np.ones((6, 8)),
+                                                   ell_eff=ELL[:8], fsky=0.03),
+                           "ell_eff has 8 bins but the noise spectra 10"),
+    "covariance signal spectra": (lambda m, c: covariance(_noise(100, (6, 10)),
+                                                          np.ones((3, 10)), ell_eff=ELL,
+                                                          fsky=0.03),
+                                  r"signal spectra \(nspec, nbins\) = \(3, 10\) != noise "
+                                  r"spectra \(6, 10\)"),
+    "covariance flat noise": (lambda m, c: covariance(_noise(100, (60,)), np.ones((6, 8)),
+                                                      ell_eff=ELL[:8], fsky=0.03),
+                              "signal spectra give a 48-vector, noise spectra a 60-vector"),
+    "sample variance flat signal": (lambda m, c: sample_variance_covariance(
+        np.ones(55), ELL, 30, 0.03), "signal: 55 values is not a multiple of nbins = 10"),
+    "sample variance signal": (lambda m, c: sample_variance_covariance(
+        np.ones((6, 8)), ELL, 30, 0.03), r"signal: need \(nspec, nbins = 10\)"),
+    "sample variance delta_ell": (lambda m, c: sample_variance_covariance(
+        np.ones((6, 10)), ELL, np.full(8, 30.0), 0.03), r"delta_ell: need a scalar or \(10,\)"),
+}
+
+
+@pytest.mark.parametrize("case", MISMATCHED_BINNING, ids=list(MISMATCHED_BINNING))
+def test_mismatched_binning(case, model, cov, monkeypatch):
+    call, match = MISMATCHED_BINNING[case]
+    # nothing long starts: no MC covariance, no sampler
+    monkeypatch.setattr(_lik, "noise_covariance",
+                        lambda *a, **k: pytest.fail("noise covariance computed"))
+    monkeypatch.setattr(_lik.emcee, "EnsembleSampler",
+                        lambda *a, **k: pytest.fail("sampler started"))
+    with pytest.raises(ValueError, match=match):
+        call(model, cov)
+
+
+def _singular_by_duplication(cov, k):
+    """cov with element k replaced by element 0 + ½ element k−1: exactly singular."""
+    T = np.eye(len(cov))
+    T[k] = 0.0
+    T[k, 0], T[k, k - 1] = 1.0, T[k, k - 1] + 0.5
+    return T @ cov @ T.T
+
+
+NOT_POSITIVE_DEFINITE = {
+    "likelihood indefinite": (lambda m, c: GaussianLikelihood(
+        m.flat(THETA0), c - 2 * np.eye(60) * np.diag(c).max(), m, CFG),
+        r"covariance \(60×60\) is not positive definite: Cholesky failed"),
+    "likelihood negative variance": (lambda m, c: GaussianLikelihood(
+        m.flat(THETA0), np.diag(np.r_[-1.0, np.ones(59)]), m, CFG), "not positive definite"),
+    "fisher indefinite": (lambda m, c: fisher(m, CFG, -c), "not positive definite"),
+    "sample indefinite": (lambda m, c: sample(m.flat(THETA0), -c, m, CFG),
+                          "not positive definite"),
+    "covariance too few realisations": (lambda m, c: covariance(_noise(30, (6, 10))),
+                                        "only 30 realisations for a 60-element vector"),
+    "covariance zero-variance bin": (lambda m, c: covariance(
+        _noise(500, (6, 10)) * np.r_[0.0, np.ones(9)]), "not positive definite"),
+    "covariance duplicated spectrum": (lambda m, c: covariance(
+        np.repeat(_noise(500, (3, 10)), 2, axis=1)),
+        "not positive definite"),
+    "cholesky not square": (lambda m, c: cholesky(c[:, :50]), "need a square matrix"),
+    "cholesky non-finite": (lambda m, c: cholesky(np.where(np.eye(60) > 0, np.nan, c)),
+                            "non-finite"),
+    "cholesky not symmetric": (lambda m, c: cholesky(c + np.triu(np.ones_like(c), 1) * c.max()),
+                               "not symmetric"),
+    "likelihood not square": (lambda m, c: GaussianLikelihood(m.flat(THETA0), c[:, :50], m, CFG),
+                              "need a square matrix"),
+}
+
+
+@pytest.mark.parametrize("case", NOT_POSITIVE_DEFINITE, ids=list(NOT_POSITIVE_DEFINITE))
+def test_not_positive_definite_covariance(case, model, cov, monkeypatch):
+    call, match = NOT_POSITIVE_DEFINITE[case]
+    monkeypatch.setattr(_lik.emcee, "EnsembleSampler",
+                        lambda *a, **k: pytest.fail("sampler started"))
+    with pytest.raises(ValueError, match=match):
+        call(model, cov)
+
+
+def test_singular_covariance_passing_cholesky_is_rejected(model, cov):
+    """An exactly singular covariance (one element a combination of others, e.g. a
+    duplicated map) passes LAPACK's Cholesky about half the time, with a pivot ~1e-16:
+    the relative-pivot check catches it; a valid covariance is untouched."""
+    cholesky(cov)
+    messages = []
+    for k in range(1, 30):
+        with pytest.raises(ValueError, match="not positive definite") as err:
+            GaussianLikelihood(model.flat(THETA0), _singular_by_duplication(cov, k), model,
+                               CFG)
+        messages.append(str(err.value))
+    assert any("numerically singular" in msg for msg in messages)
+    assert any("Cholesky failed" in msg for msg in messages)
+    with pytest.raises(ValueError, match="numerically singular|Cholesky failed"):
+        fisher(model, CFG, _singular_by_duplication(cov, 4))

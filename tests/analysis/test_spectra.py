@@ -186,3 +186,45 @@ def test_bb_unbiased_over_realizations(mask, binning, cls):
     assert np.all(np.abs(z) < 3.5), z
     # and the windows agree with a top-hat binning of the (smooth) input to ~5 %
     np.testing.assert_allclose(expected, binning.bin_dell(cls[2])[0], rtol=0.05)
+
+
+# ---- bad input: a mask with no pixels (analysis acceptance) ------------------------------
+NPIX16 = hp.nside2npix(16)
+
+
+@pytest.mark.parametrize("seenpix, kwargs", [
+    (np.zeros(NPIX16, bool), {}),
+    (np.zeros(NPIX16), {}),
+    (np.full(NPIX16, hp.UNSEEN), {}),
+    (np.full(NPIX16, np.nan), {}),
+    (-np.ones(NPIX16), {}),
+    (np.zeros(NPIX16), {"aposize_deg": 0}),
+    (np.linspace(0, 1, NPIX16), {"threshold": 1.0}),
+], ids=["bool", "float", "unseen", "nan", "negative", "binary", "threshold"])
+def test_make_mask_without_pixels(seenpix, kwargs, monkeypatch):
+    # the error comes before the (slow) apodisation
+    monkeypatch.setattr(nmt, "mask_apodization",
+                        lambda *a, **k: pytest.fail("apodisation of an empty mask"))
+    with pytest.raises(ValueError, match="seenpix: the mask has no pixels"):
+        make_mask(seenpix, **kwargs)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(hp.nside2npix(NSIDE)), "mask: the mask has no pixels"),
+    (-np.ones(hp.nside2npix(NSIDE)), "mask: values must be finite and >= 0"),
+    (np.full(hp.nside2npix(NSIDE), np.nan), "mask: values must be finite"),
+], ids=["zero", "negative", "nan"])
+def test_cross_spectra_mask_without_pixels(bad, match, binning):
+    with pytest.raises(ValueError, match=match):
+        CrossSpectra(bad, binning, [0.0, 1.0])
+    with pytest.raises(ValueError, match="mask: "):
+        effective_fsky(bad)
+
+
+def test_cross_spectra_mask_with_nan(mask, binning):
+    m = mask.copy()
+    m[0] = np.nan
+    with pytest.raises(ValueError, match="mask: values must be finite"):
+        CrossSpectra(m, binning, [0.0])
+    with pytest.raises(ValueError, match="mask: non-finite"):
+        effective_fsky(m)

@@ -1,0 +1,101 @@
+"""Noise characterisation of the reconstructed sub-band maps (paper section 3.3):
+``qubic-cl noise``.
+
+For each nrec (maps per physical band), the noise-only Monte-Carlo realisations of
+``montecarlo.run_noise_realizations`` (shared with the forecast: ``<output>/forecast/
+noise_nrec<n>/``) give, on the patch (seenpix):
+
+* C(θ)/C(0) of every map and Stokes parameter, averaged over realisations, with the
+  angle of its first zero crossing (the paper: correlated below ≈ 8.5° at 150 GHz, the
+  inter-peak distance);
+* the (Stokes × sub-band) correlation matrix of the noise, per pixel, averaged over the
+  patch, over the 2·nrec sub-bands of both bands (the paper: neighbouring sub-bands of a
+  band anti-correlated, Stokes parameters uncorrelated).
+
+Writes ``noise_nrec<n>/correlations.npz`` (theta [deg], C, C_err (nmaps, 3, nθ), zero
+[deg] (nmaps, 3), R, R_err (3·nmaps, 3·nmaps), labels, nus [Hz]) and the figures
+``ctheta.png`` and ``band_correlation.png``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["neighbour_correlation", "noise_characterisation"]
+
+
+def neighbour_correlation(R, nrec_band: int, nbands: int) -> np.ndarray:
+    """(3,) mean correlation of neighbouring sub-bands of the same band, per Stokes, from
+    a Stokes-major (3·nmaps)² matrix (NaN for nrec_band = 1)."""
+    nmaps = nrec_band * nbands
+    out = np.full(3, np.nan)
+    if nrec_band < 2:
+        return out
+    for s in range(3):
+        vals = [R[s * nmaps + b * nrec_band + i, s * nmaps + b * nrec_band + i + 1]
+                for b in range(nbands) for i in range(nrec_band - 1)]
+        out[s] = np.mean(vals)
+    return out
+
+
+def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = True,
+                           log=print, nbins: int = 30, theta_max_deg: float = 20.0,
+                           max_pixels: int | None = 3000) -> dict:
+    """Run (or resume) the noise Monte-Carlo for each nrec in ``nrecs`` and characterise
+    the noise maps; returns {nrec: summary dict}. ``out``: default ``<output>/forecast``
+    (the forecast's folder, whose noise realisations are reused)."""
+    from ..config import ConfigError
+    from ..io import save_npz
+    from .correlations import (angular_correlation, band_correlation_matrix,
+                               first_zero_crossing, plot_angular_correlation,
+                               plot_band_correlation_matrix)
+    from .forecast import _check_folder, _noise_maps
+    cfg.validate()
+    nrecs = sorted(set(int(n) for n in nrecs))
+    for n in nrecs:
+        if not 1 <= n <= 5:
+            raise ConfigError(f"nrec: must be in [1, 5] (got {n})")
+        nsub_out = cfg.mapmaking.nsub_out or cfg.bands.nsub
+        for name, v in (("bands.nsub", cfg.bands.nsub), ("mapmaking.nsub_out", nsub_out)):
+            if v % n:
+                raise ConfigError(f"{name}: must be a multiple of nrec = {n} (got {v})")
+    out = Path(cfg.output) / "forecast" if out is None else Path(out)
+    _check_folder(cfg, out)
+    results = {}
+    for n in nrecs:
+        log(f"noise Monte-Carlo, nrec {n} per band ({cfg.analysis.nreal} realisations)")
+        data = _noise_maps(cfg, n, out, progress, log)
+        maps, seen, nus = data["maps"].astype(np.float64), data["seenpix"], data["nus"]
+        nmaps = maps.shape[1]
+        theta, C, err = angular_correlation(maps, seen, nbins=nbins,
+                                            theta_max_deg=theta_max_deg,
+                                            realization_axis=0, max_pixels=max_pixels)
+        zero = first_zero_crossing(theta, C)
+        R, labels, R_err = band_correlation_matrix(maps, seen, nus=nus)
+        nb = len(cfg.bands.bands)
+        neigh = neighbour_correlation(R, n, nb)
+        folder = out / f"noise_nrec{n}"
+        save_npz(folder / "correlations.npz", theta=theta, C=C, C_err=err, zero=zero, R=R,
+                 R_err=R_err, labels=np.array(labels), nus=nus)
+        lab = [f"{s} {nu / 1e9:.1f} GHz" for nu in nus for s in "IQU"]
+        plot_angular_correlation(folder / "ctheta.png", theta, C, lab, err=err,
+                                 title=f"noise C(θ)/C(0), nrec {n} per band")
+        plot_band_correlation_matrix(folder / "band_correlation.png", R, labels,
+                                     title=f"noise correlation, Stokes × sub-band, nrec {n}")
+        # Stokes × Stokes of the same sub-band: off-diagonal blocks of R
+        cross = [R[s * nmaps + i, t * nmaps + i] for i in range(nmaps)
+                 for s in range(3) for t in range(s + 1, 3)]
+        results[n] = {"nus_GHz": [float(x) / 1e9 for x in nus], "zero_deg": zero.tolist(),
+                      "neighbour_correlation_IQU": neigh.tolist(),
+                      "max_abs_stokes_correlation": float(np.max(np.abs(cross))),
+                      "files": [str(folder / x) for x in
+                                ("correlations.npz", "ctheta.png", "band_correlation.png")]}
+        log(f"  nrec {n}: first zero of C(θ) [deg], I/Q/U per map: " + "; ".join(
+            f"{nu / 1e9:.0f} GHz " + "/".join(f"{z:.1f}" for z in zrow)
+            for nu, zrow in zip(nus, zero)))
+        if n >= 2:
+            log("  neighbouring sub-bands correlation I/Q/U: " +
+                "/".join(f"{v:+.2f}" for v in neigh) +
+                f"; largest |Stokes x Stokes| correlation {results[n]['max_abs_stokes_correlation']:.2f}")
+    return results

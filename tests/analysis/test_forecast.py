@@ -1,0 +1,152 @@
+"""The four-case forecast chain: end to end on a tiny configuration, resumable, checked."""
+import json
+
+import numpy as np
+import pytest
+
+from qubic_cl.analysis.forecast import (CASES, case_config, parameter_config, run_forecast,
+                                        small_config)
+from qubic_cl.cli import main
+from qubic_cl.config import ConfigError, SimulationConfig
+
+
+def tiny(tmp_path):
+    cfg = SimulationConfig(nside=32, precision="float64", output=str(tmp_path / "run"))
+    cfg.instrument.ndet, cfg.pointing.npointings = 30, 120
+    cfg.bands.nsub = 2
+    cfg.mapmaking.tol = 1e-7
+    a = cfg.analysis
+    a.nreal, a.nlb, a.lmin, a.aposize = 4, 10, 20.0, 8.0
+    a.covariance, a.planck_channels = "knox", [143, 353]
+    a.nwalkers, a.nsteps, a.discard = 16, 400, 100
+    return cfg.validate()
+
+
+@pytest.fixture(scope="module")
+def forecast(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("forecast")
+    cfg = tiny(tmp)
+    logs = []
+    results = run_forecast(cfg, (1, 4), progress=False, log=logs.append)
+    return cfg, results, tmp / "run" / "forecast", logs
+
+
+def test_chain_writes_every_output(forecast):
+    cfg, results, out, _ = forecast
+    assert set(results) == {1, 4}
+    for c in (1, 4):
+        for name in ("spectra.npz", "fit.json", "chain.npz", "triangle.png", "spectra.png"):
+            assert (out / f"case{c}" / name).is_file()
+    report = (out / "report.md").read_text()
+    rows = [ln.split(" | ")[0] for ln in report.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert rows[1:] == ["| 1", "| 4"]
+    summary = json.loads((out / "forecast.json").read_text())
+    assert set(summary["cases"]) == {"1", "4"} and summary["ordering"] is None
+
+
+def test_case_content(forecast):
+    cfg, results, out, _ = forecast
+    with np.load(out / "case1" / "spectra.npz") as f:
+        assert f["signal"].shape == (4, 3, 4)             # 2 QUBIC maps, 3 spectra, 4 bins
+        assert f["noise"].shape == (4, 3, 4)
+    with np.load(out / "case4" / "spectra.npz") as f:
+        labels = list(f["labels"])
+        assert len(labels) == 6 and labels[-2:] == ["Planck 143 GHz", "Planck 353 GHz"]
+        assert f["signal"].shape == (4, 21, 4)
+        nus = f["nus"]
+    assert np.all(np.diff(nus[:2]) > 0) and np.all(nus[:4] > 100e9)
+    assert results[1]["free"] == ["r"] and results[4]["free"] == ["r", "A_d", "alpha_d"]
+    for f in results.values():
+        assert f["sigma_r"] > 0 and f["sigma_r_fisher"] > 0
+        assert 0.1 < f["acceptance_fraction"] < 0.9
+
+
+def test_noise_bias_removed_and_signal_enters(forecast):
+    """Signal − noise spectra of the same realisation is the sky (plus sky × noise
+    crosses): on the dust-dominated Planck 353 auto-spectrum it is positive and of the
+    order of the dust model, while the noise auto-spectra are positive on average."""
+    cfg, _, out, _ = forecast
+    with np.load(out / "case4" / "spectra.npz") as f:
+        S, N, ell = f["signal"], f["noise"], f["ell_eff"]
+    sky353 = (S - N)[:, -1].mean()
+    dust = cfg.sky.A_d * np.mean((ell / 80.0) ** cfg.sky.alpha_d)
+    assert 0.2 * dust < sky353 < 3 * dust
+    assert N[:, 0].mean() > 0 and N[:, -1].mean() > 0
+
+
+def test_resume_recomputes_nothing(forecast):
+    cfg, _, out, _ = forecast
+    files = sorted(out.glob("noise_nrec*/*.npz")) + sorted(out.glob("sky_*.npz")) + \
+        sorted(out.glob("case*/spectra.npz"))
+    mtimes = [p.stat().st_mtime_ns for p in files]
+    logs = []
+    run_forecast(cfg, (1,), progress=False, log=logs.append)
+    assert [p.stat().st_mtime_ns for p in files] == mtimes
+    assert any("already done" in str(x) for x in logs)
+
+
+def test_other_configuration_refused(forecast):
+    cfg, _, out, _ = forecast
+    other = tiny(out.parent.parent)
+    other.instrument.ndet = 31
+    with pytest.raises(ValueError, match="another configuration.*instrument.ndet"):
+        run_forecast(other, (1,), progress=False, log=lambda *a: None)
+
+
+def test_bad_input_before_any_work(tmp_path):
+    cfg = tiny(tmp_path)
+    with pytest.raises(ValueError, match="case: must be among"):
+        run_forecast(cfg, (5,), progress=False)
+    cfg.bands.nsub, cfg.analysis.nrec_spectral_imaging = 4, 3
+    cfg.mapmaking.nsub_out = 0
+    with pytest.raises(ConfigError, match="bands.nsub.*nrec_spectral_imaging = 3"):
+        run_forecast(cfg, (4,), progress=False)
+    assert not (tmp_path / "run").exists()
+    cfg = tiny(tmp_path)
+    cfg.analysis.discard = cfg.analysis.nsteps
+    with pytest.raises(ConfigError, match="analysis.discard"):
+        cfg.validate()
+
+
+def test_cases_and_priors():
+    cfg = small_config()
+    assert case_config(cfg, CASES[4]).bands.nrec == 2
+    assert not case_config(cfg, CASES[1]).sky.dust
+    p1, p2 = parameter_config(cfg, CASES[1]), parameter_config(cfg, CASES[2])
+    assert p1["A_d"] == 0.0 and p1["r"]["free"]
+    assert p2["A_d"]["init"] == cfg.sky.A_d and p2["beta_d"] == cfg.sky.beta_d
+
+
+def test_cli_fit_and_init(tmp_path, capsys, forecast):
+    cfg, _, out, _ = forecast
+    path = tmp_path / "tiny.toml"
+    path.write_text(cfg.to_toml())
+    assert main(["fit", str(path), "--case", "1", "--quiet"]) == 0
+    assert "case 1 (CMB only)" in capsys.readouterr().out
+    assert main(["fit", str(path), "--case", "7"]) == 2
+    assert "--case" in capsys.readouterr().err
+    assert main(["forecast", str(path), "--small"]) == 2
+    assert main(["init", str(tmp_path / "small.toml"), "--small"]) == 0
+    small = SimulationConfig.from_toml(tmp_path / "small.toml")
+    assert small.nside == 64 and small.analysis.covariance == "knox"
+
+
+def test_noise_characterisation(tmp_path, capsys):
+    """C(θ) and the Stokes × sub-band matrix from the Monte-Carlo are written with the
+    right shapes (their estimators are tested in test_correlations); bad nrec refused."""
+    from qubic_cl.analysis.noise_study import noise_characterisation
+    cfg = tiny(tmp_path)
+    cfg.analysis.nreal = 3
+    res = noise_characterisation(cfg, (2,), progress=False, log=lambda *a: None,
+                                 max_pixels=500)
+    r = res[2]
+    assert len(r["nus_GHz"]) == 4 and len(r["zero_deg"]) == 4
+    with np.load(tmp_path / "run" / "forecast" / "noise_nrec2" / "correlations.npz") as f:
+        R = f["R"]
+        assert R.shape == (12, 12) and np.allclose(np.diag(R), 1)
+        assert np.allclose(R, R.T)
+    assert (tmp_path / "run" / "forecast" / "noise_nrec2" / "ctheta.png").is_file()
+    path = tmp_path / "tiny.toml"
+    path.write_text(cfg.to_toml())
+    assert main(["noise", str(path), "--nrec", "3"]) == 2
+    assert "multiple of nrec = 3" in capsys.readouterr().err
