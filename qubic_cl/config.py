@@ -239,7 +239,7 @@ class AnalysisConfig:
     sample_variance: bool = True
     fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask (0.015: paper)
     nwalkers: int = 32
-    nsteps: int = 3000
+    nsteps: int = 5000
     discard: int = 1000
     thin: int = 1
     seed: int = 11                # emcee seed

@@ -96,7 +96,6 @@ def small_config():
     cfg.mapmaking.tol, cfg.mapmaking.maxiter = 1e-6, 400
     a = cfg.analysis
     a.nreal, a.nlb, a.covariance = 16, 20, "knox"
-    a.nsteps, a.discard = 3000, 1000
     return cfg.validate()
 
 

@@ -9,7 +9,8 @@ A x = b by PCG (spec 7). Outputs are full-sky maps, 0 outside the unknowns.
 Angular resolution (``mapmaking.convolution``, decision 7): ``none`` (δ peaks, maps at
 the instrument's native resolution), ``operator`` (H_i = Σ_j Δν_ij H_ij C_Kij with
 fwhm_K = √(fwhm_j² − min_i fwhm²); map i at the resolution of its highest frequency;
-residuals against the given true maps smoothed to it) and ``appendix-b`` (data simulated
+residuals against the given true maps, smoothed to it unless sky.smoothing already
+did; pass-through kernels and full-sky unknowns with the generic estimator) and ``appendix-b`` (data simulated
 with smoothed sub-maps, no convolution in the operator; the effective resolution and
 frequency of each map are reported).
 
@@ -17,9 +18,12 @@ Estimators (``mapmaking.external``):
 * ``generic`` (default): unknowns on every pixel any peak reaches (Hᵀ1 > 0 for any
   sub-frequency of any band); Planck-like data on those pixels, weight 0 inside the
   patch (coverage/max > coverage_cut) and 1/σ² outside — their noise enters the map.
+  With ``convolution = "operator"`` the unknowns are the full sky: the healpy kernels
+  are global, so the data depend on the sky outside the reached pixels.
 * ``fixed-outside``: unknowns on the patch only, the sky outside fixed to the true band
   maps and subtracted from the data (the reference's variant, spec 6.3).
-* ``none``: QUBIC alone, unknowns on every pixel reached.
+* ``none``: QUBIC alone, unknowns on every pixel reached (with ``convolution =
+  "operator"`` the sky outside them, seen through the global kernels, is not modelled).
 """
 from __future__ import annotations
 
@@ -35,6 +39,7 @@ from ..operators.convolution import (ConvolvedMaps, GaussianConvolution, kernel_
                                      reconstructed_fwhm)
 from ..operators.invn import InvN
 from ..sky import bandpass_correction_maps, dust_maps, subfrequency_maps, sync_maps
+from ..sky.maps import SMOOTHING_ITER
 from ..sky.seds import dust_sed
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 from .external import external_data
@@ -187,7 +192,13 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
             # H_i = Σ_j Δν_ij H_ij C_Kij: one input map per sub-frequency, kernels of decision 7
             acq = polychromatic_acquisition(inst, pointing, cfg.nside, sb,
                                             per_subfrequency_maps=True, dtype=dtype)
-            conv = ConvolvedMaps(cfg.nside, kernel_fwhm(fwhm_j, sb.group), sb.group)
+            # Pass-through kernels I + A (B_K − 1) P M (convolution module docstring):
+            # plain S_K S_min differs from the healpy.smoothing at fwhm_j of the simulated
+            # sub-maps by 1.5-2% (iter 3) / 4-6% (iter 0) of the map RMS at nside 32,
+            # the pass-through form by 1-3e-4 (iter 3, as healpy.smoothing) / 2-8e-4
+            # (iter 0). Exact transpose either way.
+            conv = ConvolvedMaps(cfg.nside, kernel_fwhm(fwhm_j, sb.group), sb.group,
+                                 iter=SMOOTHING_ITER, passthrough=True)
             fwhms.append(reconstructed_fwhm(fwhm_j, sb.group))
             nus.append(sb.nu_rec)
         elif m.convolution == "appendix-b":
@@ -231,12 +242,29 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     for acq in acqs:
         cov_all = acq.T(np.ones(acq.shapeout)).reshape(acq.nmap, 3, -1)[:, 0].sum(axis=0)
         reached |= cov_all > 0
+    if m.convolution == "operator" and m.external == "generic":
+        # H C depends on the sky far outside the pixels the peaks reach: the healpy
+        # kernels C_K are band-limited (ℓ ≤ 3 nside − 1) hence global, not local (a
+        # plain S_K keeps ~0.74 of a one-pixel impulse and rings over the whole sphere
+        # at nside 32; the pass-through form leaks ~50x less, but not nothing).
+        # Unknowns on the reached pixels only leave the sky outside them out of the
+        # model (plain S_K: ~10% of the map RMS leaks in, Q/U errors of 2-3x their RMS
+        # on noiseless data; the truth is not a solution). The unknowns
+        # are therefore the full sky, the external data constraining them outside the
+        # patch (fixed-outside models the outside sky through x_out instead).
+        reached = np.ones_like(reached)
     pixels = PixelSet(cfg.nside, np.flatnonzero(seenpix if m.external in ("fixed-outside", "patch")
                                                 else reached))
     truth = None if true_maps is None else np.concatenate([true_maps[b] for b in cfg.bands.bands])
-    if truth is not None and m.convolution == "operator":
-        # the reconstructed map i is at the resolution of its highest frequency
-        truth = np.array([GaussianConvolution(cfg.nside, f)(t) for f, t in zip(fwhm_rec, truth)])
+    if truth is not None and m.convolution == "operator" and not cfg.sky.smoothing:
+        # the reconstructed map i is at the resolution of its highest frequency. With
+        # sky.smoothing the given true maps are already the mean of the sub-maps smoothed
+        # at their own fwhm_j (the reference's maps_input_convolved, spec 4.5), within
+        # ~1e-2 of the sub-maps at min fwhm_j: smoothing them again would double-smooth
+        # (7% of the I RMS at nside 32), and the external data, made from the truth,
+        # would then contradict the QUBIC data.
+        truth = np.array([GaussianConvolution(cfg.nside, f, iter=SMOOTHING_ITER)(t)
+                          for f, t in zip(fwhm_rec, truth)])
     ext_w = ext_m = x_out = None
     if m.external == "generic":
         ext = external_data(truth, band_of_map, seenpix, seed=m.seed_planck,

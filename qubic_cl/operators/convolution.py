@@ -40,6 +40,18 @@ the HEALPix quadrature error, which grows with ℓ_in/nside; measured against
 ℓ_in = 2 nside. iter = 3 agrees with ``healpy.smoothing`` to ~1e-15. Simulation and
 map-making use the same S, so either choice gives a consistent model; iter only sets how
 closely S is a true Gaussian.
+
+Pass-through form (``passthrough=True``). S' = I + A (B − 1) P_n(MA) M = S + (I − A P_n M):
+the part of the map the analysis does not capture (above lmax, or lost to the quadrature)
+passes unsmoothed instead of being deleted. Transpose S'ᵀ = I + A P_n (B − 1) M (the same
+derivation, B − 1 being real and diagonal); symmetric for iter = 0. Why: at nside 32 with
+lmax = 3 nside − 1, A P_3 M is far from the identity even on band-limited maps (the HEALPix
+quadrature fails near ℓ = 3 nside), so S_K S_min differs from the single smoothing
+S_{√(K²+min²)} of the simulated sub-maps by ~2% of the map RMS (iter 3; 15-30% for
+iter 0), and a one-pixel impulse rings over the whole sphere. With S', the quadrature
+error only enters multiplied by 1 − b_ℓ (≤ 2% for QUBIC's sub-degree kernels at nside 32),
+S' → I as fwhm → 0, and S'_K S_min reproduces S_{√(K²+min²)} to ~1e-4 (see the tests);
+this is the form the map-making operator uses (decision 7).
 """
 from __future__ import annotations
 
@@ -87,10 +99,12 @@ class GaussianConvolution(Operator):
     dtype : float32 or float64 of the returned maps (transforms always in float64).
     iter : Jacobi iterations of the analysis, default 0 (symmetric, 2 transforms);
         3 reproduces ``healpy.smoothing`` / the reference (8 transforms).
+    passthrough : S' = I + A (B − 1) P M instead of S (module docstring): what the
+        transforms miss passes unsmoothed; default False (``healpy.smoothing``).
     """
 
     def __init__(self, nside: int, fwhm: float, lmax: int | None = None, dtype=np.float64,
-                 iter: int = 0):
+                 iter: int = 0, passthrough: bool = False):
         self.nside = check_nside(nside)
         self.npix = 12 * self.nside ** 2
         f = _check_fwhm(fwhm)
@@ -112,6 +126,9 @@ class GaussianConvolution(Operator):
             # (lmax+1, 3): T beam, then the spin-2 beam exp(-(ℓ(ℓ+1)-4)σ²/2) for E and B
             self.beam = np.ascontiguousarray(hp.gauss_beam(self.fwhm, lmax=self.lmax,
                                                            pol=True)[:, :3])
+        self.passthrough = bool(passthrough)
+        if self.passthrough and self.beam is not None:
+            self.beam = self.beam - 1.0          # S' = I + A (B − 1) P M
 
     @property
     def is_identity(self) -> bool:
@@ -144,17 +161,20 @@ class GaussianConvolution(Operator):
     def _apply(self, x):
         if self.beam is None:
             return np.array(x, dtype=self.dtype, copy=True)
-        return np.asarray(self._A(self._B(self._P(self._M(x)))), dtype=self.dtype)
+        y = self._A(self._B(self._P(self._M(x))))
+        return np.asarray(y + x if self.passthrough else y, dtype=self.dtype)
 
     def _apply_transpose(self, y):
         # Sᵀ = A P_n(MA) B M (= S for iter = 0), module docstring
         if self.beam is None:
             return np.array(y, dtype=self.dtype, copy=True)
-        return np.asarray(self._A(self._P(self._B(self._M(y)))), dtype=self.dtype)
+        x = self._A(self._P(self._B(self._M(y))))
+        return np.asarray(x + y if self.passthrough else x, dtype=self.dtype)
 
     def __repr__(self):
         return (f"GaussianConvolution(nside={self.nside}, fwhm={self.fwhm:.6g} rad, "
-                f"lmax={self.lmax}, iter={self.iter}, {self.dtype})")
+                f"lmax={self.lmax}, iter={self.iter}, passthrough={self.passthrough}, "
+                f"{self.dtype})")
 
 
 def kernel_fwhm(fwhm_sub, group) -> np.ndarray:
@@ -195,11 +215,11 @@ class ConvolvedMaps(Operator):
     fwhm_K : (nsub,) kernel FWHM [rad] (e.g. :func:`kernel_fwhm`); 0 = identity.
     map_of_sub : (nsub,) int, reconstructed map seen by each sub-frequency (labels
         0..nrec-1, e.g. ``SubBands.group``).
-    lmax, dtype, iter : as :class:`GaussianConvolution`.
+    lmax, dtype, iter, passthrough : as :class:`GaussianConvolution`.
     """
 
     def __init__(self, nside: int, fwhm_K, map_of_sub, lmax: int | None = None,
-                 dtype=np.float64, iter: int = 0):
+                 dtype=np.float64, iter: int = 0, passthrough: bool = False):
         self.nside = check_nside(nside)
         self.npix = 12 * self.nside ** 2
         self.fwhm_K = _check_fwhm(np.atleast_1d(fwhm_K), "fwhm_K")
@@ -214,7 +234,7 @@ class ConvolvedMaps(Operator):
         for f in self.fwhm_K:        # one operator per distinct kernel
             if float(f) not in cache:
                 cache[float(f)] = GaussianConvolution(self.nside, float(f), lmax, self.dtype,
-                                                      iter)
+                                                      iter, passthrough)
         self.kernels = [cache[float(f)] for f in self.fwhm_K]
 
     def _apply(self, x):

@@ -195,6 +195,43 @@ def test_kernel_fwhm_validation():
         reconstructed_fwhm([0.1, -0.2], [0, 0])
 
 
+# --- pass-through form I + A (B − 1) P M (decision 7 in the map-making) ------------------
+@pytest.mark.parametrize("iter", [0, 3])
+def test_passthrough_exact_adjoint_and_limits(iter, rng):
+    """S' = S + (I − A P M): exact transpose, identity at fwhm 0."""
+    C = GaussianConvolution(NSIDE, np.radians(0.4), iter=iter, passthrough=True)
+    assert rel_adjoint_error(C, rng) < 1e-10
+    x = rng.normal(size=C.shapein)
+    assert np.array_equal(GaussianConvolution(NSIDE, 0.0, passthrough=True)(x), x)
+    plain = GaussianConvolution(NSIDE, np.radians(0.4), iter=iter)
+    want = plain(x) + x - plain._A(plain._P(plain._M(x)))
+    assert np.allclose(C(x), want, rtol=0, atol=1e-12 * np.abs(x).max())
+
+
+def test_passthrough_is_local_and_composes_like_healpy_smoothing():
+    """Sub-pixel kernels (QUBIC at nside 32): the plain S_K is a global band-limiting
+    projection (it keeps ~0.74 of a one-pixel Q impulse and S_K S_min misses the single
+    healpy.smoothing at √(K² + min²) by ~2% of the map RMS), the pass-through form is
+    local (≥ 0.99 at the pixel, < 5e-3 elsewhere) and composes to < 1e-3."""
+    nside, lmax = 32, 95
+    npix = 12 * nside ** 2
+    e = np.zeros((3, npix))
+    e[1, 0] = 1.0
+    k, fmin = 0.0049, 0.0061
+    plain, pt = (GaussianConvolution(nside, k, iter=3, passthrough=p) for p in (False, True))
+    assert plain(e)[1, 0] < 0.8
+    y = pt(e)
+    assert y[1, 0] > 0.99 and np.abs(np.delete(y.ravel(), npix + 0)).max() < 5e-3
+    _, m = band_limited(nside, lmax, lmax, seed=1)
+    smin = hp.smoothing(m, fwhm=fmin, pol=True, iter=3, lmax=lmax)
+    want = hp.smoothing(m, fwhm=np.hypot(k, fmin), pol=True, iter=3, lmax=lmax)
+    rms = lambda a: np.sqrt((a ** 2).mean(-1))
+    err_plain = rms(plain(smin) - want) / rms(want)
+    err_pt = rms(pt(smin) - want) / rms(want)
+    assert np.all(err_plain > 5e-3), err_plain
+    assert np.all(err_pt < 1e-3), err_pt
+
+
 # --- ConvolvedMaps --------------------------------------------------------------------------
 def convolved_maps(dtype=np.float64):
     fwhm = np.radians([3.0, 2.5, 2.0, 6.0, 5.0, 4.0])
