@@ -233,6 +233,7 @@ class AnalysisConfig:
     lmin: float = 40.0            # smallest ell_eff kept
     lmax: int = 0                 # end of the binned range (0: 2 nside)
     planck_channels: list = field(default_factory=lambda: [100, 143, 217, 353])  # HFI maps of cases 3, 4 [GHz]
+    planck_beam: bool = False     # smooth the Planck-like maps by their beams (then beam-equalised pairs)
     nrec_spectral_imaging: int = 2   # maps per physical band in case 4
     covariance: str = "mc"        # mc: Monte-Carlo noise + sample variance (paper) | knox: analytic
     noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)

@@ -278,3 +278,14 @@ def test_mass_levels_enclose_the_fractions():
         assert h[h >= lev].sum() / h.sum() == pytest.approx(frac, abs=0.01)
     # a 2-d Gaussian's 68.3 % region is Δχ² = 2.30: the height there is exp(-1.15)
     assert levels[1] == pytest.approx(np.exp(-1.15), rel=0.05)
+
+
+def test_plot_bb_data_model(tmp_path):
+    from qubic_cl.plots import plot_bb_data_model
+    ell = np.array([50.0, 80.0, 110.0])
+    d = np.ones((3, 3))
+    p = plot_bb_data_model(tmp_path / "dm.png", ell, d, 0.1 * d, d, ["a×a", "a×b", "b×b"])
+    assert p.is_file() and p.stat().st_size > 0
+    with pytest.raises(ValueError, match="err: expected"):
+        plot_bb_data_model(tmp_path / "bad.png", ell, d, d[:, :2], d, ["a×a", "a×b", "b×b"])
+    assert not (tmp_path / "bad.png").exists()

@@ -28,8 +28,11 @@ file is already there (a killed run resumes; nothing finished is recomputed):
 
 Planck-like maps of the likelihood (cases 3, 4): for channel c, the sky at the nominal
 frequency (the frequency the model uses; the reference band-averages over ν(1 ± 0.1)),
-smoothed by the channel's beam (spec 6.1), plus white noise of the channel's depth at
-the map nside. Realisation k uses the noise draw of the external data of noise
+plus white noise of the channel's depth at the map nside; smoothed by the channel's
+beam (spec 6.1) only with ``analysis.planck_beam`` (the reference's option, off by
+default like ``mapmaking.planck_beam``: the QUBIC maps of ``convolution = none`` have no
+beam either, so every pair shares one NaMaster workspace; with beams, each pair of
+different beams needs its own workspace and smoothed fields, ~10× the spectra time). Realisation k uses the noise draw of the external data of noise
 realisation k (``default_rng([seed_planck_k, c])``), so the 143 / 217 GHz noise of the
 likelihood maps is the very noise that entered the reconstruction, as with real data.
 
@@ -218,9 +221,9 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         return {k: f[k] for k in f.files}
 
 
-def _planck_sky(cfg, case, channels) -> np.ndarray:
+def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
     """(nch, 3, npix) Planck-like sky maps [µK_CMB] at the nominal channel frequencies,
-    smoothed by the channel beams."""
+    smoothed by the channel beams if ``beam``."""
     import healpy as hp
 
     from ..mapmaking.external import PLANCK
@@ -235,7 +238,7 @@ def _planck_sky(cfg, case, channels) -> np.ndarray:
         maps += dust_maps(nus, dust_t, beta, s.T_d)
     if case.number != 1 and sync_t is not None:
         maps += sync_maps(nus, sync_t, s.beta_s)
-    for k, ch in enumerate(channels):
+    for k, ch in enumerate(channels if beam else []):
         maps[k] = hp.smoothing(maps[k], fwhm=np.radians(PLANCK[ch][2] / 60), pol=True,
                                lmax=3 * nside - 1)
     return maps
@@ -252,7 +255,7 @@ def _planck_noise(channels, nside, seed_planck) -> np.ndarray:
 def _binning_key(cfg, case, channels) -> str:
     a = cfg.analysis
     return json.dumps([a.aposize, a.nlb, a.lmin, a.lmax, a.nreal,
-                       list(channels) if case.planck else []])
+                       list(channels) if case.planck else [], a.planck_beam])
 
 
 def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
@@ -277,9 +280,11 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
         raise ValueError("the noise and sky reconstructions have different patches")
     mask = make_mask(seen, aposize_deg=a.aposize)
     binning = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin)
-    fwhm = [float(np.degrees(f)) for f in sky["fwhm"]] + [PLANCK[c][2] / 60 for c in channels]
+    fwhm = [float(np.degrees(f)) for f in sky["fwhm"]] + \
+        [PLANCK[c][2] / 60 if a.planck_beam else 0.0 for c in channels]
     cs = CrossSpectra(mask, binning, fwhm, cache_dir=out / "workspaces")
-    psky = _planck_sky(case_config(cfg, case), case, channels) if channels else None
+    psky = (_planck_sky(case_config(cfg, case), case, channels, a.planck_beam)
+            if channels else None)
     S, N = [], []
     t = time.perf_counter()
     for k in tqdm(range(a.nreal), desc=f"spectra case {case.number}", unit="real",
