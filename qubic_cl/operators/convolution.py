@@ -37,9 +37,10 @@ Accuracy of iter = 0. One-step analysis of a map band-limited to ℓ_in is exact
 the HEALPix quadrature error, which grows with ℓ_in/nside; measured against
 ``healpy.smoothing(iter=3)`` at nside 32 (rms relative difference per Stokes map):
 2-4e-3 for ℓ_in = nside and a 0.4° beam (~1e-3 for a 3° beam), ~1e-2 for
-ℓ_in = 2 nside. iter = 3 agrees with ``healpy.smoothing`` to ~1e-15. Simulation and
-map-making use the same S, so either choice gives a consistent model; iter only sets how
-closely S is a true Gaussian.
+ℓ_in = 2 nside. iter = 3 agrees with ``healpy.smoothing`` to ~1e-15. The map-making
+composes kernels (S_K applied to a map already at the smallest FWHM), and the plain S
+does not compose to the simulation's single smoothing at low nside (next paragraph):
+the map-making uses the pass-through form with iter = 3.
 
 Pass-through form (``passthrough=True``). S' = I + A (B − 1) P_n(MA) M = S + (I − A P_n M):
 the part of the map the analysis does not capture (above lmax, or lost to the quadrature)
