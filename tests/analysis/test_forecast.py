@@ -9,6 +9,8 @@ from qubic_cl.analysis.forecast import (CASES, case_config, parameter_config, ru
 from qubic_cl.cli import main
 from qubic_cl.config import ConfigError, SimulationConfig
 
+pytestmark = pytest.mark.slow
+
 
 def tiny(tmp_path):
     cfg = SimulationConfig(nside=32, precision="float64", output=str(tmp_path / "run"))
