@@ -196,9 +196,11 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
             # plain S_K S_min differs from the healpy.smoothing at fwhm_j of the simulated
             # sub-maps by 1.5-2% (iter 3) / 4-6% (iter 0) of the map RMS at nside 32,
             # the pass-through form by 1-3e-4 (iter 3, as healpy.smoothing) / 2-8e-4
-            # (iter 0). Exact transpose either way.
+            # (iter 0). iter 0: 2 transforms per kernel instead of 8 (the host part of an
+            # iteration at nside 256 drops ~4x) for noiseless Q/U errors of 6-8% instead
+            # of 6-7% at nside 32. Exact transpose, and symmetric, with iter 0.
             conv = ConvolvedMaps(cfg.nside, kernel_fwhm(fwhm_j, sb.group), sb.group,
-                                 iter=SMOOTHING_ITER, passthrough=True)
+                                 iter=0, passthrough=True)
             fwhms.append(reconstructed_fwhm(fwhm_j, sb.group))
             nus.append(sb.nu_rec)
         elif m.convolution == "appendix-b":
