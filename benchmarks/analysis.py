@@ -20,14 +20,24 @@ Cross-spectra cases (each one ``CrossSpectra.compute`` of all 21 pairs):
 * cached — a new object on the same cache dir: workspaces read from disk.
 
 Columns: workspaces computed / loaded from disk / memory hits (``cs.stats``), NaMaster
-fields built, seconds (total and per pair), split into the time spent obtaining
-workspaces, smoothing maps (relative-beam equalisation), building the map fields
-(purified spin-2 SHTs) and the coupled C_ℓ + decoupling; peak RSS after the case.
+fields built, wall seconds (total and per pair) and process CPU seconds (all threads),
+the wall time split into obtaining workspaces, smoothing maps (relative-beam
+equalisation), building the map fields (purified spin-2 SHTs, outside the workspaces),
+``compute_coupled_cell`` ("Cl") and the rest (decoupling, bookkeeping); peak RSS after
+the case. With 2 cores, CPU ≈ 2 × wall when the process had both; CPU ≈ wall means
+another process held a core, and the CPU columns are then the ones to compare.
 
 MCMC: ``likelihood.sample`` (emcee stretch move, vectorised) with r, A_d, α_d free on the
 ``SkyModel`` of the 6 frequencies and the kept bins' ℓ_eff, a Knox covariance
 (``sample_variance_covariance`` of fiducial signal + white-noise bias on the autos,
-f_sky = effective f_sky of the mask), data = fiducial model + one Gaussian draw.
+f_sky = effective f_sky of the mask), data = fiducial model + one Gaussian draw. One row
+in this process (BLAS threads as the environment sets them), one in a child process with
+``OPENBLAS_NUM_THREADS=1``: the χ² is a (nwalkers/2 × n) @ (n × n) product per call, and
+threaded OpenBLAS on it is ~10× slower when the cores are shared.
+
+Duration on the 2-core development machine with both cores free: ~5.5 min at the
+defaults (maps ~10 s, cold ~125 s, warm and cached ~55 s each, MCMC ~5-30 s); ``--nside
+128`` takes ~45 s.
 """
 from __future__ import annotations
 
