@@ -85,7 +85,7 @@ PAPER_ORDER = (1, 4, 3, 2)
 
 
 def small_config():
-    """The built-in small configuration: the four cases in ~10–20 min on 2 cores.
+    """The built-in small configuration: the four cases in about 19 min on 2 cores.
 
     Dual band, nside 64, 124 detectors per focal plane, 600 random pointings, nsub 4,
     noise scaled to 3 years; 16 noise realisations per nrec; Δℓ = 20 from ℓ_eff ≥ 40 to
