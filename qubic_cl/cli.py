@@ -103,6 +103,12 @@ def _fmt_bytes(n):
     return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
+def _print_written(paths, sizes: bool = False):
+    print("wrote:")
+    for p in paths:
+        print(f"  {p}  ({_fmt_bytes(Path(p).stat().st_size)})" if sizes else f"  {p}")
+
+
 def _simulate(args):
     from . import io
     from .config import ConfigError
@@ -134,9 +140,7 @@ def _simulate(args):
     s = sim.summary()["patch"]
     print(f"patch: centre (l, b) = ({s['center_galactic'][0]:.2f}, {s['center_galactic'][1]:.2f}) deg, "
           f"radius {s['radius']:.1f} deg at coverage > 0.2, fsky {s['fsky']:.4f}")
-    print("wrote:")
-    for p in written:
-        print(f"  {p}  ({_fmt_bytes(p.stat().st_size)})")
+    _print_written(written, sizes=True)
     return 0
 
 
@@ -189,9 +193,7 @@ def _reconstruct_and_write(cfg, pointing, tods, true, out, args):
             line += "; residual RMS on the patch I/Q/U " + "/".join(
                 f"{v:.3g}" for v in np.sqrt((r ** 2).mean(axis=1))) + " uK"
         print(line)
-    print("wrote:")
-    for p in written:
-        print(f"  {p}")
+    _print_written(written)
     return 0
 
 
@@ -273,9 +275,7 @@ def _spectra(args):
              for k in ("Dl_BB", "Nl_BB") if k in result}
     written.append(plots.plot_bb_spectra(out / "spectra_bb.png", result["ell_eff"], shown,
                                          [f"{nu:.1f} GHz" for nu in nus]))
-    print("wrote:")
-    for p in written:
-        print(f"  {p}")
+    _print_written(written)
     return 0
 
 
@@ -285,9 +285,7 @@ def _forecast(args):
     from .config import ConfigError
     try:
         cfg = _load_config(args)
-        cases = [args.case] if getattr(args, "case", None) else sorted(CASES)
-        if any(c not in CASES for c in cases):
-            raise ConfigError(f"--case: must be one of {sorted(CASES)} (got {args.case})")
+        cases = [args.case] if getattr(args, "case", None) is not None else sorted(CASES)
         out = Path(cfg.output) / "forecast"
         print(f"qubic-cl {args.command}: case(s) {', '.join(map(str, cases))}, nside "
               f"{cfg.nside}, {cfg.instrument.ndet} detectors/band x {cfg.pointing.npointings}"
@@ -315,10 +313,7 @@ def _noise(args):
     except (ConfigError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print("wrote:")
-    for r in res.values():
-        for f in r["files"]:
-            print(f"  {f}")
+    _print_written([f for r in res.values() for f in r["files"]])
     return 0
 
 

@@ -268,8 +268,9 @@ class AnalysisConfig:
                  f"must be one of {NOISE_COVARIANCES}", self.noise_covariance)
         _require(0 <= self.fsky <= 1, f"{p}.fsky", "must be in [0, 1] (0: measured)",
                  self.fsky)
-        _require(isinstance(self.nwalkers, int) and self.nwalkers >= 2, f"{p}.nwalkers",
-                 "must be an integer >= 2", self.nwalkers)
+        _require(isinstance(self.nwalkers, int) and self.nwalkers >= 6, f"{p}.nwalkers",
+                 "must be an integer >= 6 (emcee needs 2 x the up to 3 free parameters)",
+                 self.nwalkers)
         _require(isinstance(self.nsteps, int) and self.nsteps >= 2, f"{p}.nsteps",
                  "must be an integer >= 2", self.nsteps)
         _require(isinstance(self.discard, int) and 0 <= self.discard < self.nsteps,

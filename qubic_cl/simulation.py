@@ -261,7 +261,7 @@ def write_simulation(sim: Simulation, out) -> list:
     from .pointing_io import save_pointing
     out = Path(out)
     cfg = sim.config
-    written = [io._atomic(out / "config.toml", lambda tmp: Path(tmp).write_text(cfg.to_toml())),
+    written = [io.save_text(out / "config.toml", cfg.to_toml()),
                save_pointing(out / "pointing.h5", sim.pointing)]
     tod = {}
     for b, r in sim.bands.items():
@@ -284,8 +284,7 @@ def write_simulation(sim: Simulation, out) -> list:
                    nsamp=sim.pointing.nsamp,
                    evaluations={str(b): r.nevaluations for b, r in sim.bands.items()},
                    **{k: _jsonable(v) for k, v in sim.summary().items()})
-    written.append(io._atomic(out / "summary.json",
-                              lambda tmp: Path(tmp).write_text(json.dumps(summary, indent=2))))
+    written.append(io.save_text(out / "summary.json", json.dumps(summary, indent=2)))
     return written
 
 

@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["Case", "CASES", "PAPER_SIGMA_R", "PAPER_ORDER", "small_config", "case_config",
-           "fiducial", "parameter_config", "run_forecast", "write_report"]
+           "check_nrec", "fiducial", "parameter_config", "run_forecast", "write_report"]
 
 
 @dataclass(frozen=True)
@@ -104,19 +104,25 @@ def small_config():
 
 def case_config(cfg, case: Case):
     """The simulation configuration of a case: its nrec per band and sky content."""
-    from ..config import ConfigError
     c = copy.deepcopy(cfg)
     c.bands.nrec = cfg.analysis.nrec_spectral_imaging if case.spectral_imaging else 1
     c.sky.cmb = True
     c.sky.dust = case.dust
     if case.number == 1:
         c.sky.synchrotron = False
-    nsub_out = c.mapmaking.nsub_out or c.bands.nsub
-    for name, n in (("bands.nsub", c.bands.nsub), ("mapmaking.nsub_out", nsub_out)):
-        if n % c.bands.nrec:
-            raise ConfigError(f"{name}: must be a multiple of analysis.nrec_spectral_imaging"
-                              f" = {c.bands.nrec} for case {case.number} (got {n})")
+    check_nrec(cfg, c.bands.nrec, f"analysis.nrec_spectral_imaging = {c.bands.nrec} for "
+               f"case {case.number}")
     return c.validate()
+
+
+def check_nrec(cfg, nrec: int, what: str):
+    """ConfigError unless bands.nsub and the reconstruction's nsub_out are multiples of
+    ``nrec`` (maps per band); ``what`` names where nrec comes from."""
+    from ..config import ConfigError
+    nsub_out = cfg.mapmaking.nsub_out or cfg.bands.nsub
+    for name, n in (("bands.nsub", cfg.bands.nsub), ("mapmaking.nsub_out", nsub_out)):
+        if n % nrec:
+            raise ConfigError(f"{name}: must be a multiple of {what} (got {n})")
 
 
 def fiducial(cfg, case: Case) -> dict:
@@ -189,12 +195,7 @@ def _noise_maps(cfg, nrec, out, progress, log):
     c.validate()
     paths = run_noise_realizations(c, cfg.analysis.nreal, out / f"noise_nrec{nrec}",
                                    progress=progress, log=log)
-    data = load_realizations(paths)
-    data["seed_planck"] = []
-    for p in paths:
-        with np.load(p) as f:
-            data["seed_planck"].append(int(f["seed_planck"]))
-    return data
+    return load_realizations(paths)
 
 
 def _sky_reconstruction(cfg, case, out, log) -> dict:
@@ -311,7 +312,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
 
 
 def _covariance(cfg, model, fid_full, sp, data):
-    from .likelihood import cholesky, covariance, sample_variance_covariance
+    from .likelihood import covariance, sample_variance_covariance
     a = cfg.analysis
     fsky = a.fsky or float(sp["fsky"])
     ell, dl = sp["ell_eff"], float(sp["delta_ell"])
@@ -324,9 +325,7 @@ def _covariance(cfg, model, fid_full, sp, data):
     if a.sample_variance:
         total = total + model(fid_full)
     total, nclip = _positive_spectra(total)
-    cov = sample_variance_covariance(total, ell, dl, fsky)
-    cholesky(cov)
-    return cov, fsky, nclip
+    return sample_variance_covariance(total, ell, dl, fsky), fsky, nclip
 
 
 def _positive_spectra(total, floor: float = 1e-3):
@@ -367,7 +366,7 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         log(f"  case {case.number}: {nclip} eigenvalue(s) of the per-bin map-map spectra "
             f"raised to make the Knox covariance positive definite (few realisations)")
     t = time.perf_counter()
-    res = sample(data, cov, model, params, nwalkers=max(a.nwalkers, 2 * params.nfree),
+    res = sample(data, cov, model, params, nwalkers=a.nwalkers,
                  nsteps=a.nsteps, discard=a.discard, thin=a.thin, seed=a.seed)
     t_mcmc = time.perf_counter() - t
     fis = fisher(model, params, cov, fiducial={n: fid[n] for n in params.free_names})

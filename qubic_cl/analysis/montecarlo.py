@@ -67,13 +67,16 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
 
 
 def load_realizations(paths) -> dict:
-    """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm."""
+    """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm, and
+    seed_planck (nreal,) (the external data's noise seed of each realisation)."""
     paths = list(paths)
     if not paths:
         raise ValueError("paths: no realisation files")
-    maps = []
+    maps, seeds = [], []
     for p in paths:
         with np.load(p) as f:
             maps.append(f["maps"])
+            seeds.append(int(f["seed_planck"]))
             seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
-    return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm)
+    return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
+                seed_planck=np.array(seeds))

@@ -50,16 +50,13 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
     from .correlations import (angular_correlation, band_correlation_matrix,
                                first_zero_crossing, plot_angular_correlation,
                                plot_band_correlation_matrix)
-    from .forecast import _check_folder, _noise_maps
+    from .forecast import _check_folder, _noise_maps, check_nrec
     cfg.validate()
     nrecs = sorted(set(int(n) for n in nrecs))
     for n in nrecs:
         if not 1 <= n <= 5:
             raise ConfigError(f"nrec: must be in [1, 5] (got {n})")
-        nsub_out = cfg.mapmaking.nsub_out or cfg.bands.nsub
-        for name, v in (("bands.nsub", cfg.bands.nsub), ("mapmaking.nsub_out", nsub_out)):
-            if v % n:
-                raise ConfigError(f"{name}: must be a multiple of nrec = {n} (got {v})")
+        check_nrec(cfg, n, f"nrec = {n}")
     out = Path(cfg.output) / "forecast" if out is None else Path(out)
     _check_folder(cfg, out)
     results = {}

@@ -67,8 +67,7 @@ def write_reconstruction(rec, cfg, out, figures: bool = True) -> list:
     written += [io.save_map(out / "coverage.fits", rec.coverage),
                 io.save_map(out / "seenpix.fits", rec.seenpix.astype(np.float32)),
                 io.save_map(out / "unknown.fits", rec.unknown.astype(np.float32))]
-    write_json = lambda name, obj: io._atomic(  # noqa: E731
-        out / name, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2)))
+    write_json = lambda name, obj: io.save_text(out / name, json.dumps(obj, indent=2))  # noqa: E731
     written.append(write_json("convergence.json", rec.history))
     patch = patch_summary(rec.coverage, cfg.mapmaking.coverage_cut)
     meta = dict(nus_GHz=(rec.nus / 1e9).tolist(), fwhm_deg=np.degrees(rec.fwhm).tolist(),

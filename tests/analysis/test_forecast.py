@@ -108,6 +108,10 @@ def test_bad_input_before_any_work(tmp_path):
     cfg.analysis.discard = cfg.analysis.nsteps
     with pytest.raises(ConfigError, match="analysis.discard"):
         cfg.validate()
+    cfg = tiny(tmp_path)
+    cfg.analysis.nwalkers = 4
+    with pytest.raises(ConfigError, match="analysis.nwalkers"):
+        cfg.validate()
 
 
 def test_cases_and_priors():
@@ -126,7 +130,7 @@ def test_cli_fit_and_init(tmp_path, capsys, forecast):
     assert main(["fit", str(path), "--case", "1", "--quiet"]) == 0
     assert "case 1 (CMB only)" in capsys.readouterr().out
     assert main(["fit", str(path), "--case", "7"]) == 2
-    assert "--case" in capsys.readouterr().err
+    assert "case: must be among" in capsys.readouterr().err
     assert main(["forecast", str(path), "--small"]) == 2
     assert main(["init", str(tmp_path / "small.toml"), "--small"]) == 0
     small = SimulationConfig.from_toml(tmp_path / "small.toml")

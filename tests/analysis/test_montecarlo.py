@@ -32,6 +32,7 @@ def test_resume_never_recomputes(tmp_path):
     assert any("1 of 2" in str(c) for c in calls)
     data = load_realizations(p2)
     assert data["maps"].shape == (2, 1, 3, 12 * 16 ** 2)
+    assert list(data["seed_planck"]) == [realization_seeds(cfg.noise.seed, k)[1] for k in (0, 1)]
     assert not np.array_equal(data["maps"][0], data["maps"][1])
     # a fresh run of realisation 1 alone reproduces it exactly
     other = tmp_path / "again"
