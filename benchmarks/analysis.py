@@ -54,13 +54,20 @@ from pathlib import Path
 
 import healpy as hp
 import numpy as np
-
 from _util import peak_rss
+
 from qubic_cl.analysis import spectra as spectra_mod
-from qubic_cl.analysis.likelihood import sample, sample_variance_covariance, upper_triangle
+from qubic_cl.analysis.covmat import sample_variance_covariance
+from qubic_cl.analysis.likelihood import sample
 from qubic_cl.analysis.model import SkyModel
-from qubic_cl.analysis.spectra import Binning, CrossSpectra, effective_fsky, make_mask
-from qubic_cl.mapmaking.external import PLANCK, planck_sigma
+from qubic_cl.analysis.spectra import (
+    Binning,
+    CrossSpectra,
+    effective_fsky,
+    make_mask,
+    upper_triangle,
+)
+from qubic_cl.instrument.planck import PLANCK, planck_sigma
 from qubic_cl.sky.cmb import cmb_map
 
 QUBIC_NUS = (140.0, 160.0, 205.0, 235.0)        # GHz, nrec 4 over the two bands
@@ -272,7 +279,8 @@ def mcmc_row(args, g, label=None) -> dict:
                  seed=args.seed)
     sec, cpu = time.perf_counter() - t, time.process_time() - tc
     tau = ", ".join(f"{x:.0f}" for x in res.autocorr_time)
-    row = (f"| {label or blas_threads():>12} | {args.nwalkers:>8} | {args.nsteps:>6} | {sec:>6.2f} | {cpu:>6.2f} | "
+    row = (f"| {label or blas_threads():>12} | {args.nwalkers:>8} | {args.nsteps:>6} | "
+           f"{sec:>6.2f} | {cpu:>6.2f} | "
            f"{args.nsteps / sec:>7.0f} | {args.nwalkers * args.nsteps / sec:>12.0f} | "
            f"{sec / (2 * args.nsteps) * 1e3:>7.3f} | "
            f"{np.mean(res.acceptance_fraction):>6.3f} | {tau:>24} | "

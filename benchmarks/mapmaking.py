@@ -19,39 +19,13 @@ import argparse
 import time
 
 import numpy as np
-
 from _util import peak_rss
+
 from qubic_cl.config import SimulationConfig
 from qubic_cl.device import get_device
 from qubic_cl.mapmaking import pipeline
 from qubic_cl.mapmaking.pcg import pcg
-from qubic_cl.operators.acquisition import Acquisition
-from qubic_cl.operators.invn import InvN
 from qubic_cl.simulation import run_simulation
-
-CLOCK = {"kernels": 0.0, "transfers": 0.0}
-
-
-def _timed(fn, key):
-    def wrapper(*a, **k):
-        q = get_device().queue
-        q.finish()
-        t = time.perf_counter()
-        out = fn(*a, **k)
-        q.finish()
-        CLOCK[key] += time.perf_counter() - t
-        return out
-    return wrapper
-
-
-def instrument():
-    Acquisition.forward_device = _timed(Acquisition.forward_device, "kernels")
-    Acquisition.transpose_device = _timed(Acquisition.transpose_device, "kernels")
-    InvN.apply_device = _timed(InvN.apply_device, "kernels")
-    Acquisition.maps_to_device = _timed(Acquisition.maps_to_device, "transfers")
-    Acquisition.window_to_maps = _timed(Acquisition.window_to_maps, "transfers")
-
-
 
 
 def main():
@@ -66,7 +40,8 @@ def main():
     print(f"device: {get_device().name}")
     print(f"2 bands x {args.ndet} detectors x {args.nsamp} samples, nside {args.nside}, "
           f"nsub {args.nsub}/band, float32, generic estimator\n")
-    instrument()
+    dev = get_device()
+    dev.profiling = True                 # the device's kernel / transfer timers
     head = (f"{'nrec':>4} {'conv':>8} {'s/iter':>7} {'kernels':>8} {'transfers':>9} "
             f"{'host':>6} {'iters':>6} {'to conv.':>9} {'RSS GiB':>8}")
     print(head)
@@ -76,23 +51,21 @@ def main():
         cfg.instrument.ndet, cfg.pointing.npointings = args.ndet, args.nsamp
         cfg.bands.nsub, cfg.bands.nrec = args.nsub, nrec_band
         sim = run_simulation(cfg, progress=False, log=lambda *a: None)
-        tods = {b: (r.tod, r.sigma) for b, r in sim.bands.items()}
-        true = {b: r.true_maps for b, r in sim.bands.items()}
         for conv in ("none", "operator"):
             cfg.mapmaking.convolution = conv
             cfg.sky.smoothing = conv == "operator"
-            system = pipeline.build_system(cfg, sim.pointing, tods, true)
+            system = pipeline.build_system(cfg, sim.pointing, sim.tods(), sim.true_maps())
             A, M, b = system.problem.A, system.M, system.b
             x = np.zeros_like(b)
             A(x)                                        # warm-up (builds, first launches)
-            for k in CLOCK:
-                CLOCK[k] = 0.0
+            dev.timings.clear()
             t = time.perf_counter()
             for _ in range(args.iterations):
                 q = A(b)
                 M(q)
             it_time = (time.perf_counter() - t) / args.iterations
-            kern, tr = CLOCK["kernels"] / args.iterations, CLOCK["transfers"] / args.iterations
+            kern = dev.timings["kernels"] / args.iterations
+            tr = dev.timings["transfers"] / args.iterations
             niter, total = "-", "-"
             if args.solve:
                 res = pcg(A, b, M, tol=1e-8, maxiter=1000)

@@ -20,9 +20,9 @@ import sys
 import time
 
 import numpy as np
-
 from _util import peak_rss
-from qubic_cl import QubicInstrument, Pointing, get_device, polychromatic_acquisition, sub_bands
+
+from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquisition, sub_bands
 from qubic_cl.operators.acquisition import Acquisition
 from qubic_cl.operators.reference import reference_matrix
 
@@ -111,7 +111,8 @@ def main():
         del H0
     csr_f, csr_t = best
     print("  ratios below are against the faster CSR of each direction\n")
-    head = f"{'nsamp':>6} {'frac':>5} {'nsub':>4} {'dtype':>7} {'evals':>9} {'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6}"
+    head = (f"{'nsamp':>6} {'frac':>5} {'nsub':>4} {'dtype':>7} {'evals':>9} "
+            f"{'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6}")
     print(head)
     print("-" * len(head))
     for nsamp in ((1000,) if args.quick else (1000, 10000)):
@@ -129,7 +130,8 @@ def main():
         out = subprocess.run([sys.executable, __file__, "--memory-child", str(nsamp)],
                              capture_output=True, text=True, check=True).stdout
         r = json.loads(out.strip().splitlines()[-1])
-        print(f"  {nsamp:>6} samples: peak RSS {r['rss'] / 2**30:.2f} GiB, TOD {r['tod'] / 2**30:.2f} GiB, "
+        print(f"  {nsamp:>6} samples: peak RSS {r['rss'] / 2**30:.2f} GiB, "
+              f"TOD {r['tod'] / 2**30:.2f} GiB, "
               f"RSS - TOD {(r['rss'] - r['tod']) / 2**30:.2f} GiB")
 
 

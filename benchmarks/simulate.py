@@ -12,11 +12,10 @@ import argparse
 import time
 
 from _util import peak_rss
+
 from qubic_cl.config import SimulationConfig
 from qubic_cl.device import get_device
 from qubic_cl.simulation import estimate, run_simulation
-
-
 
 
 def main():

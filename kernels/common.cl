@@ -40,7 +40,12 @@ typedef float acc_t;
 typedef float4 acc4_t;
 #endif
 
-/* number of VW-sample blocks handled by one work-item of the forward projection */
-#ifndef QCL_NB
-#define QCL_NB 8
+/* The host (qubic_cl/device.py) is the one source of the geometry constants:
+ *   -DQCL_VW : samples per vector (must match the vector type above)
+ *   -DQCL_NB : VW-sample vectors handled by one work-item of the projections */
+#if !defined(QCL_VW) || !defined(QCL_NB)
+#error "build with -DQCL_VW=<samples per vector> -DQCL_NB=<vectors per work-item>"
+#endif
+#if QCL_VW != VW
+#error "QCL_VW does not match the vector width of this precision"
 #endif

@@ -1,22 +1,24 @@
 """Typed configuration of a qubic_cl run, loaded from / written to TOML.
 
-Every section is a dataclass; ``SimulationConfig.from_toml(path)`` reads a file in which
-any key may be omitted (defaults below), and ``validate()`` checks every value before any
-computation, raising ``ConfigError`` with the dotted name of the parameter and the
-accepted range. ``to_toml()`` writes the full configuration back (``qubic-cl init``).
+Every section is a dataclass; ``SimulationConfig.load(path, overrides)`` reads a file in
+which any key may be omitted (defaults below) and applies ``key=value`` overrides (the
+CLI's ``--set``); ``validate()`` checks every value before any computation, raising
+``ConfigError`` with the dotted name of the parameter and the accepted range.
+``to_toml()`` writes the full configuration back (``qubic-cl init``).
 Units: frequencies GHz in band names, angles deg, durations as stated per field.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import tomllib
+
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
            "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "SimulationConfig",
-           "STRATEGIES"]
+           "STRATEGIES", "ESTIMATORS", "apply_overrides"]
 
 STRATEGIES = ("random", "repeat", "sweeping", "file")
 
@@ -54,7 +56,7 @@ class BandConfig:
     bands: list = field(default_factory=lambda: [150, 220])   # GHz; [150, 220] = dual band
     nsub: int = 8                 # integration sub-frequencies per band
     nrec: int = 1                 # reconstructed sub-bands per band (divides nsub)
-    rule: str = "trapezoid"       # 'trapezoid' (paper) or 'midpoint' (HEAD)
+    rule: str = "trapezoid"       # 'trapezoid' (paper) or 'midpoint' (current reference code)
 
     def validate(self, p="bands"):
         _require(isinstance(self.bands, list) and 1 <= len(self.bands) <= 2
@@ -132,7 +134,8 @@ class SkyConfig:
     T_d: float = 20.0             # [K]
     beta_d_std: float = 0.0       # spatial scatter of beta_d (0: constant)
     seed_beta: int = 5            # seed of the beta_d map when beta_d_std > 0
-    dust_template: str = ""       # optional FITS (I, Q, U at 353 GHz, uK_CMB) instead of the Gaussian field
+    dust_template: str = ""       # optional FITS (I, Q, U at 353 GHz, uK_CMB) instead of the
+                                  # Gaussian field
     seed_dust: int = 2
     synchrotron: bool = False
     A_s: float = 2.0              # BB synchrotron D_ell(80) at 23 GHz [uK_CMB^2]
@@ -181,12 +184,13 @@ CONVOLUTIONS = ("none", "operator", "appendix-b")
 
 @dataclass
 class MapMakingConfig:
-    """Reconstruction (spec 4, 6, 7; decisions 2, 5, 6, 7). nrec per band is bands.nrec."""
+    """Reconstruction: sub-frequencies, estimator, resolution, PCG. The number of maps
+    per band is ``bands.nrec``."""
 
     nsub_out: int = 0             # sub-frequencies per band in the reconstruction (0: = bands.nsub)
     rule_out: str = ""            # integration rule of the reconstruction ('': = bands.rule)
     convolution: str = "none"     # none | operator (H_i = sum_j H_ij C_Kij) | appendix-b
-    external: str = "generic"     # generic | fixed-outside | none | patch
+    estimator: str = "generic"    # generic | fixed-outside | none | patch (pipeline docstring)
     coverage_cut: float = 0.2     # patch = coverage / max > coverage_cut
     planck_noise: bool = True     # noise in the external data
     planck_beam: bool = False     # smooth the external maps by the Planck beam
@@ -204,8 +208,8 @@ class MapMakingConfig:
                  "must be '', 'trapezoid' or 'midpoint'", self.rule_out)
         _require(self.convolution in CONVOLUTIONS, f"{p}.convolution",
                  f"must be one of {CONVOLUTIONS}", self.convolution)
-        _require(self.external in ESTIMATORS, f"{p}.external", f"must be one of {ESTIMATORS}",
-                 self.external)
+        _require(self.estimator in ESTIMATORS, f"{p}.estimator",
+                 f"must be one of {ESTIMATORS}", self.estimator)
         _require(0 < self.coverage_cut < 1, f"{p}.coverage_cut", "must be in (0, 1)",
                  self.coverage_cut)
         _require(self.tol > 0, f"{p}.tol", "must be > 0", self.tol)
@@ -222,23 +226,26 @@ PLANCK_CHANNELS = (30, 44, 70, 100, 143, 217, 353)
 
 @dataclass
 class AnalysisConfig:
-    """Spectra, likelihood and the four-case forecast (spec 8; decisions 8, 9).
+    """Spectra, likelihood and the four-case forecast (spec 8).
 
     Used by ``qubic-cl fit`` and ``qubic-cl forecast`` (``qubic_cl.analysis.forecast``).
     """
 
-    nreal: int = 20               # noise Monte-Carlo realisations per nrec (PAPER-ERA n_real)
+    nreal: int = 20               # noise Monte-Carlo realisations per nrec (20 in the paper's fit)
     aposize: float = 10.0         # C1 apodisation of the patch mask [deg]
     nlb: int = 30                 # bin width Delta_ell
     lmin: float = 40.0            # smallest ell_eff kept
     lmax: int = 0                 # end of the binned range (0: 2 nside)
-    planck_channels: list = field(default_factory=lambda: [100, 143, 217, 353])  # HFI maps of cases 3, 4 [GHz]
-    planck_beam: bool = False     # smooth the Planck-like maps by their beams (then beam-equalised pairs)
+    # HFI maps of cases 3, 4 [GHz]
+    planck_channels: list = field(default_factory=lambda: [100, 143, 217, 353])
+    planck_beam: bool = False     # smooth the Planck-like maps by their beams
+                                  # (then beam-equalised pairs)
     nrec_spectral_imaging: int = 2   # maps per physical band in case 4
     covariance: str = "mc"        # mc: Monte-Carlo noise + sample variance (paper) | knox: analytic
     noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)
     sample_variance: bool = True
-    fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask (0.015: paper)
+    fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask
+                                  # (0.015: paper)
     nwalkers: int = 32
     nsteps: int = 5000
     discard: int = 1000
@@ -321,7 +328,7 @@ class SimulationConfig:
 
     # --- TOML ------------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, d: dict) -> "SimulationConfig":
+    def from_dict(cls, d: dict) -> SimulationConfig:
         d = dict(d)
         kw = {}
         for name, sec in _SECTIONS.items():
@@ -338,16 +345,29 @@ class SimulationConfig:
         return cfg
 
     @classmethod
-    def from_toml(cls, path) -> "SimulationConfig":
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config: file not found: {path}")
-        try:
-            with open(path, "rb") as f:
-                d = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config: {path} is not valid TOML ({exc})") from exc
-        return cls.from_dict(d)
+    def from_toml(cls, path) -> SimulationConfig:
+        return cls.from_dict(_read_toml(Path(path)))
+
+    @classmethod
+    def load(cls, path=None, overrides=(), base: dict | None = None,
+             output: str | None = None) -> SimulationConfig:
+        """The validated configuration of a TOML file (or of ``base``, a dict of the
+        same layout, or the defaults) with ``overrides`` applied.
+
+        overrides : iterable of ``"dotted.key=value"`` strings, the value in TOML
+        syntax (a bare word is taken as a string), e.g. ``"bands.nsub=4"``,
+        ``'mapmaking.estimator="none"'``. output : replaces ``output`` if given.
+        """
+        d = dict(base or {})
+        if path is not None:
+            if base is not None:
+                raise ConfigError("give a config file or a base configuration, not both")
+            d = _read_toml(Path(path))
+        apply_overrides(d, overrides)
+        cfg = cls.from_dict(d)
+        if output:
+            cfg.output = str(output)
+        return cfg.validate()
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -364,8 +384,46 @@ class SimulationConfig:
         return "\n".join(lines) + "\n"
 
 
+def _read_toml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config: file not found: {path}")
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: {path} is not valid TOML ({exc})") from exc
+
+
+def apply_overrides(d: dict, overrides) -> dict:
+    """Set each ``"dotted.key=value"`` of ``overrides`` in the nested dict ``d`` (in
+    place; the value parsed as TOML, else kept as a bare string); returns ``d``."""
+    for item in overrides or ():
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            v = value
+        *parents, leaf = key.strip().split(".")
+        node = d
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {p} is not a table")
+        node[leaf] = v
+    return d
+
+
+#: keys renamed since earlier versions: (section, old) -> new
+RENAMED = {("mapmaking", "external"): "estimator"}
+
+
 def _build(sec, sub, name):
     names = {f.name for f in dataclasses.fields(sec)}
+    for (section, old), new in RENAMED.items():
+        if section == name and old in sub:
+            raise ConfigError(f"{name}.{old}: renamed {name}.{new} (same values)")
     unknown = set(sub) - names
     if unknown:
         raise ConfigError(f"{name}: unknown key(s) {', '.join(sorted(unknown))} "

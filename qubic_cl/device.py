@@ -10,13 +10,24 @@ options for the precision and cached per (device, options) in the process.
 from __future__ import annotations
 
 import os
+import time
+from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 
 import numpy as np
 
-__all__ = ["Device", "get_device", "list_devices", "real_dtype", "NoOpenCLError"]
+__all__ = ["Device", "get_device", "list_devices", "real_dtype", "NoOpenCLError",
+           "VECTOR_WIDTH", "VECTORS_PER_ITEM", "vector_width", "samples_per_item"]
+
+#: samples per OpenCL vector in the kernels, per precision (float16 / double8 lanes);
+#: passed to the kernels as -DQCL_VW
+VECTOR_WIDTH = {np.dtype(np.float32): 16, np.dtype(np.float64): 8}
+#: vectors of consecutive samples one work-item of the projection kernels handles;
+#: passed as -DQCL_NB
+VECTORS_PER_ITEM = 8
 
 _KERNEL_FILES = ("common.cl", "healpix.cl", "projection.cl", "noise.cl", "preconditioner.cl")
 
@@ -37,6 +48,17 @@ def real_dtype(dtype) -> np.dtype:
     if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise ValueError(f"dtype: must be float32 or float64 (got {dt})")
     return dt
+
+
+def vector_width(dtype) -> int:
+    """Samples per kernel vector for the precision ``dtype``."""
+    return VECTOR_WIDTH[real_dtype(dtype)]
+
+
+def samples_per_item(dtype) -> int:
+    """Samples one projection work-item handles; TOD on the device are padded to a
+    multiple of it (the padding is zero and never read back)."""
+    return vector_width(dtype) * VECTORS_PER_ITEM
 
 
 def _cl():
@@ -94,6 +116,25 @@ class Device:
     context: object
     queue: object
     _programs: dict = field(default_factory=dict, repr=False)
+    #: wall time [s] per category ("kernels", "transfers") of the timed device calls,
+    #: accumulated while ``profiling`` is on (benchmarks); off by default
+    profiling: bool = False
+    timings: dict = field(default_factory=lambda: defaultdict(float), repr=False)
+
+    @contextmanager
+    def timed(self, category: str):
+        """Add the wall time of the block, queue drained before and after, to
+        ``timings[category]`` when ``profiling`` is on; a no-op otherwise."""
+        if not self.profiling:
+            yield
+            return
+        self.queue.finish()
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.queue.finish()
+            self.timings[category] += time.perf_counter() - t
 
     @property
     def device(self):
@@ -129,6 +170,7 @@ class Device:
             opts.append("-DQCL_DOUBLE=1")
         if self.has_fp64:
             opts.append("-DQCL_ACC_DOUBLE=1")
+        opts += [f"-DQCL_VW={vector_width(dt)}", f"-DQCL_NB={VECTORS_PER_ITEM}"]
         return tuple(opts)
 
     def acc_dtype(self, dtype) -> np.dtype:

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_writable", "save_npz", "save_text", "save_map", "save_tod", "load_tod"]
+__all__ = ["atomic_write", "check_writable", "load_tod", "map_columns", "save_map", "save_npz",
+           "save_text", "save_tod"]
 
 
 def check_writable(paths, overwrite: bool = False):
@@ -36,8 +37,16 @@ def check_writable(paths, overwrite: bool = False):
             raise PermissionError(f"cannot write to {p.parent}")
 
 
-def _atomic(path: Path, write):
-    """Call ``write(tmp)`` on a temporary name beside ``path``, then rename it to ``path``."""
+def atomic_write(path, write) -> Path:
+    """Write the file ``path`` atomically: afterwards it is either complete or as before.
+
+    Calls ``write(tmp)`` with ``tmp`` (str) a unique temporary name ending in ".part" in
+    the folder of ``path`` (created if missing); ``write`` creates that file (so it gets
+    the user's umask permissions) and must name the format explicitly where a library
+    infers it from the suffix. Then renames ``tmp`` to ``path`` (``os.replace``, which
+    replaces an existing file). If ``write`` raises, the temporary file is removed and
+    the exception propagates. Returns ``path`` as a :class:`~pathlib.Path`.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # a unique name, created by the writer itself (so with the user's umask permissions)
@@ -56,7 +65,7 @@ def save_npz(path, **arrays) -> Path:
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-    return _atomic(path, write)
+    return atomic_write(path, write)
 
 
 def save_text(path, text: str) -> Path:
@@ -64,7 +73,12 @@ def save_text(path, text: str) -> Path:
     def write(tmp):
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
-    return _atomic(path, write)
+    return atomic_write(path, write)
+
+
+def map_columns(nus) -> list:
+    """FITS column names ``I_<ν>GHz``, ``Q_…``, ``U_…`` of maps at ``nus`` [Hz]."""
+    return [f"{s}_{nu / 1e9:.4f}GHz" for nu in nus for s in "IQU"]
 
 
 def save_map(path, maps, dtype=np.float32, **kw) -> Path:
@@ -74,7 +88,7 @@ def save_map(path, maps, dtype=np.float32, **kw) -> Path:
 
     def write(tmp):
         hp.write_map(tmp, maps, overwrite=True, dtype=maps.dtype, coord="G", **kw)
-    return _atomic(path, write)
+    return atomic_write(path, write)
 
 
 def save_tod(path, bands: dict) -> Path:
@@ -94,7 +108,7 @@ def save_tod(path, bands: dict) -> Path:
                     else:
                         g.create_dataset(k, data=v)
                 g.attrs["units"] = "W"
-    return _atomic(path, write)
+    return atomic_write(path, write)
 
 
 def load_tod(path) -> dict:

@@ -1,5 +1,5 @@
 """Noise of the QUBIC TOD: white levels, PSD model and seeded realizations (spec 5.1, 5.2,
-5.4, decision 4).
+5.4).
 
 Model. Each detector d sees two independent Gaussian noises, the detector noise
 (NEP_det, 4.7e-17 W/√Hz) and the photon noise (NEP_pho,d of
@@ -17,11 +17,13 @@ Effective duration (spec 5.1): the nsamp simulated samples stand for T_eff years
 data, so noise levels are multiplied by √(nsamp τ_s/(T_eff · 31557600 s)) (off when
 ``effective_duration`` is None).
 
-Random streams (decision 4). Every (seed, band, detector, purpose) has its own stream,
+Random streams. Every (seed, band, detector, purpose) has its own stream,
 ``Generator(PCG64(SeedSequence([seed, band, packed index, purpose])))`` with purpose 0
 for the detector noise and 1 for the photon noise: a detector's noise does not depend on
 which other detectors are simulated, or in which order, and the detector and photon
-draws are independent (not the PAPER-ERA shared draw, gotcha 10.8).
+draws are independent (the paper-era reference code reseeded both with the same seed,
+so its detector and photon draws were identical: total noise (σ_det + σ_pho) z per sample,
+while its N⁻¹ assumed σ_det² + σ_pho²).
 """
 from __future__ import annotations
 

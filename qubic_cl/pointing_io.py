@@ -1,4 +1,4 @@
-"""Pointing files in HDF5 (README decision 3): :func:`save_pointing`, :func:`load_pointing`.
+"""Pointing files in HDF5: :func:`save_pointing`, :func:`load_pointing`.
 
 Layout (format_version 1), one file per pointing, root group ``/``:
 
@@ -16,7 +16,7 @@ attr ``date_obs``         str                             UTC start 'YYYY-MM-DD 
 attr ``latitude``         float64                         site latitude [deg]
 attr ``longitude``        float64                         site longitude [deg], east-positive
 attr ``period``           float64                         sampling period [s]
-attr ``fix_az``           bool                            rotations horizontal only (spec 3.4)
+attr ``fix_az``           bool                            rotations horizontal, no sky rotation
 attr ``format_version``   int                             1
 attr ``format``           str                             'qubic_cl pointing'
 ========================  ==============================  =====================================
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import _atomic
+from .io import atomic_write
 from .pointing import Pointing
 
-__all__ = ["save_pointing", "load_pointing", "FORMAT_VERSION"]
+__all__ = ["FORMAT_VERSION", "load_pointing", "save_pointing"]
 
 FORMAT_VERSION = 1
 _FORMAT = "qubic_cl pointing"
@@ -50,7 +50,9 @@ def save_pointing(path, pointing: Pointing) -> Path:
     import h5py
 
     if not isinstance(pointing, Pointing):
-        raise ValueError(f"pointing: must be a qubic_cl Pointing (got {type(pointing)})")
+        # a ValueError, like every input error of qubic_cl: the CLI reports those to the user
+        msg = f"pointing: must be a qubic_cl Pointing (got {type(pointing)})"
+        raise ValueError(msg)  # noqa: TRY004
     path = Path(path)
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: folder {path.parent} does not exist")
@@ -70,7 +72,7 @@ def save_pointing(path, pointing: Pointing) -> Path:
             if pointing.rotations is not None:
                 f.create_dataset("rotations", data=np.asarray(pointing.rotations, np.float64))
                 f["rotations"].attrs["units"] = "1"
-    return _atomic(path, write)
+    return atomic_write(path, write)
 
 
 def _attr(f, path, name):
@@ -108,7 +110,8 @@ def load_pointing(path) -> Pointing:
                     continue
                 raise ValueError(f"{path}: missing dataset '{name}'")
             if not isinstance(f[name], h5py.Dataset):
-                raise ValueError(f"{path}: '{name}' is not a dataset")
+                # a malformed file (its content, not the argument's type)
+                raise ValueError(f"{path}: '{name}' is not a dataset")  # noqa: TRY004
             data[name] = f[name][()]
     try:
         return Pointing(data["azimuth"], data["elevation"], data["pitch"], data["angle_hwp"],

@@ -1,8 +1,9 @@
-"""Scanning strategies beyond the random one (spec 3.4, README decision 3) and coverage /
-pointing summaries.
+"""Scanning strategies beyond the random one (spec 3.4; seeded, with the reference's draw
+order, so a seed gives the reference's pointings) and coverage / pointing summaries.
 
-* :func:`repeat_pointing`: the PAPER-ERA strategy, n_r = int(N / nhwp) random directions
-  observed once per HWP angle k·90°/nhwp.
+* :func:`repeat_pointing`: the strategy of the paper's runs (the default of the reference
+  code of that era), n_r = int(N / nhwp) random directions observed once per HWP angle
+  k·90°/nhwp.
 * :func:`sweeping_pointing`: constant-elevation azimuth sweeps around the tracked field
   centre, pitch triangle wave, HWP random or stepped.
 * :func:`radec_to_azel`: horizontal coordinates of a fixed equatorial direction with the
@@ -17,12 +18,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .pointing import (DEFAULT_DATE, PATCH_CENTER, SITE_LATITUDE, SITE_LONGITUDE, Pointing,
-                       equatorial_to_horizontal, galactic_to_equatorial, julian_date,
-                       local_sidereal_time)
+from .pointing import (
+    DEFAULT_DATE,
+    PATCH_CENTER,
+    SITE_LATITUDE,
+    SITE_LONGITUDE,
+    Pointing,
+    equatorial_to_horizontal,
+    galactic_to_equatorial,
+    julian_date,
+    local_sidereal_time,
+)
 
 __all__ = ["repeat_pointing", "sweeping_pointing", "radec_to_azel", "patch_summary",
-           "pointing_summary", "FIX_AZIMUTH_DEFAULT"]
+           "pointing_summary", "pointing_from_config", "nsamp_from_config",
+           "FIX_AZIMUTH_DEFAULT"]
 
 #: The reference dictionary's ``fix_azimuth`` (spec 9.1); ``apply`` False = track the field.
 FIX_AZIMUTH_DEFAULT = {"apply": False, "az": 50.0, "el": 50.0, "el_step": 1.0,
@@ -105,7 +115,7 @@ def repeat_pointing(npointings: int, nhwp_angles: int = 3, seed: int = 1,
                     center=PATCH_CENTER, dtheta: float = 15.0, date_obs: str = DEFAULT_DATE,
                     period: float = 1.0, latitude: float = SITE_LATITUDE,
                     longitude: float = SITE_LONGITUDE) -> Pointing:
-    """Repeat pointing (spec 3.4, the PAPER-ERA strategy).
+    """Repeat pointing (spec 3.4, the strategy of the paper's runs).
 
     n_r = int(npointings / nhwp_angles) random directions on the cap of radius ``dtheta``
     [deg] around ``center`` = (RA, DEC) [deg], drawn as :meth:`Pointing.random` draws them
@@ -323,3 +333,41 @@ def pointing_summary(pointing: Pointing) -> dict:
         out.update(center_galactic=centre, center_equatorial=tuple(
             float(x) for x in _vec_to_lonlat(galactic_to_equatorial() @ m)))
     return out
+
+
+# ------------------------------------------------------------------ from a configuration
+
+def pointing_from_config(cfg) -> Pointing:
+    """The pointing of a SimulationConfig's ``[pointing]`` strategy (random, repeat,
+    sweeping, or an HDF5 file)."""
+    p = cfg.pointing
+    common = dict(date_obs=p.date_obs, period=p.period)
+    if p.strategy == "random":
+        return Pointing.random(p.npointings, seed=p.seed, center=tuple(p.center),
+                               dtheta=p.dtheta, hwp_stepsize=p.hwp_stepsize, **common)
+    if p.strategy == "repeat":
+        return repeat_pointing(p.npointings, p.nhwp_angles, seed=p.seed, center=tuple(p.center),
+                               dtheta=p.dtheta, **common)
+    if p.strategy == "sweeping":
+        return sweeping_pointing(tuple(p.center), p.duration, angspeed=p.angspeed,
+                                 delta_az=p.delta_az,
+                                 nsweeps_per_elevation=p.nsweeps_per_elevation,
+                                 angspeed_psi=p.angspeed_psi, maxpsi=p.maxpsi,
+                                 hwp_stepsize=p.hwp_stepsize, random_hwp=p.random_hwp,
+                                 seed=p.seed, **common)
+    from .pointing_io import load_pointing
+    return load_pointing(p.file)
+
+
+def nsamp_from_config(cfg) -> int:
+    """Number of samples the configuration's pointing will have, without building it."""
+    p = cfg.pointing
+    if p.strategy == "random":
+        return p.npointings
+    if p.strategy == "repeat":
+        return (p.npointings // p.nhwp_angles) * p.nhwp_angles
+    if p.strategy == "sweeping":
+        return int(np.ceil(p.duration * 3600 / p.period))
+    import h5py
+    with h5py.File(p.file, "r") as f:
+        return int(f["azimuth"].shape[0])

@@ -24,7 +24,8 @@ def test_partial_file_uses_defaults(tmp_path):
     ("[noise]\ndetector_nep = -1e-17\n", "noise.detector_nep"),
     ("[bands]\nnsub = 6\nnrec = 4\n", "bands.nsub: must be a multiple of bands.nrec"),
     ("[pointing]\nstrategy = 'spiral'\n", "pointing.strategy"),
-    ("[pointing]\nstrategy = 'file'\nfile = '/nonexistent/p.h5'\n", "pointing.file: file not found"),
+    ("[pointing]\nstrategy = 'file'\nfile = '/nonexistent/p.h5'\n",
+     "pointing.file: file not found"),
     ("[sky]\ndust_template = '/nonexistent/d.fits'\n", "sky.dust_template: file not found"),
     ("nside = 100\n", "nside"),
     ("precision = 'float16'\n", "precision"),
@@ -33,6 +34,7 @@ def test_partial_file_uses_defaults(tmp_path):
     ("[noise]\nfknee = 'high'\n", "noise.fknee: expected float"),
     ("[noise]\nnep = 1\n", "noise: unknown key"),
     ("colour = 'blue'\n", "unknown top-level"),
+    ("[mapmaking]\nexternal = 'none'\n", "mapmaking.external: renamed mapmaking.estimator"),
 ])
 def test_bad_values(tmp_path, text, match):
     path = tmp_path / "c.toml"
@@ -48,3 +50,31 @@ def test_missing_and_invalid_file(tmp_path):
     bad.write_text("nside = = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
         SimulationConfig.from_toml(bad)
+
+
+def test_load_applies_overrides_in_order(tmp_path):
+    """SimulationConfig.load: the file, then each --set override (TOML values, bare words as
+    strings, nested tables created), then ``output``; the result is validated."""
+    path = tmp_path / "c.toml"
+    path.write_text("nside = 64\n[bands]\nnsub = 4\n")
+    cfg = SimulationConfig.load(path, ["bands.nrec=2", "mapmaking.estimator=patch",
+                                       "nside=32", "pointing.center=[10.0, -50.0]"],
+                                output=str(tmp_path / "out"))
+    assert (cfg.nside, cfg.bands.nsub, cfg.bands.nrec) == (32, 4, 2)
+    assert cfg.mapmaking.estimator == "patch"
+    assert cfg.pointing.center == [10.0, -50.0]
+    assert cfg.output == str(tmp_path / "out")
+    base = SimulationConfig(nside=16).to_dict()
+    assert SimulationConfig.load(None, ["bands.nsub=2"], base=base).nside == 16
+    assert SimulationConfig.load().to_dict() == SimulationConfig().to_dict()
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (["nside"], "expected key=value"),
+    (["nside=12"], "nside"),
+    (["nside=32", "nside.x=1"], "nside is not a table"),
+    (["bands.nsub=3", "bands.nrec=2"], "bands.nsub"),
+])
+def test_load_bad_overrides(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        SimulationConfig.load(None, overrides)

@@ -1,11 +1,18 @@
-"""Noise levels, PSD model and seeded realizations (spec 5.1, 5.2, 5.4, decision 4)."""
+"""Noise levels, PSD model and seeded realizations (spec 5.1, 5.2, 5.4)."""
 import numpy as np
 import pytest
 
 from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.instrument.nep import DETECTOR_NEP, photon_nep
-from qubic_cl.noise import (duration_factor, noise_psd, noise_rng, noise_sigma, noise_tod,
-                            psd_shape, white_sigma)
+from qubic_cl.noise import (
+    duration_factor,
+    noise_psd,
+    noise_rng,
+    noise_sigma,
+    noise_tod,
+    psd_shape,
+    white_sigma,
+)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +59,8 @@ def test_detector_photon_independent(inst):
     assert np.allclose(both, det + pho, rtol=1e-13, atol=0)
     zd = det / white_sigma(DETECTOR_NEP, period)
     zp = pho / white_sigma(photon_nep(inst), period)[:, None]
-    # independent draws: correlation ~ N(0, 1/N); the PAPER-ERA shared draw would give 1
+    # independent draws: correlation ~ N(0, 1/N); reseeding both with the same seed, as the
+    # paper-era reference code did, would give 1
     assert abs(np.mean(zd * zp)) < 5 / np.sqrt(zd.size)
     # total variance is the quadrature sum, not (σ_det + σ_pho)²
     s = noise_sigma(inst, nsamp, period)

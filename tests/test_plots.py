@@ -3,21 +3,17 @@ import numpy as np
 import pytest
 
 pytest.importorskip("matplotlib")
-import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.image as mpimg
 
-from qubic_cl import plots  # noqa: E402
+from qubic_cl import plots
+from qubic_cl.analysis.correlations import angular_correlation, band_correlation_matrix
+from qubic_cl.mapmaking.profiles import radial_profile
+from qubic_cl.plots import triangle
 
 NSIDE = 32
 NPIX = hp.nside2npix(NSIDE)
 CENTER = (316.0, -58.0)  # QUBIC field, galactic
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def distance_map(center=CENTER, nside=NSIDE):
-    """Angular distance [deg] of each pixel centre to ``center``, computed independently
-    of qubic_cl (healpy's angdist)."""
-    lon, lat = hp.pix2ang(nside, np.arange(hp.nside2npix(nside)), lonlat=True)
-    return np.degrees(hp.rotator.angdist([lon, lat], list(center), lonlat=True))
 
 
 def disc_mask(radius, center=CENTER, nside=NSIDE):
@@ -35,94 +31,6 @@ def check_png(path, tmp_path):
     # the atomic writer left nothing behind
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
     return img
-
-
-# ------------------------------------------------------------------- radial_profile
-
-def test_angular_distance_matches_healpy():
-    np.testing.assert_allclose(plots.angular_distance(NSIDE, CENTER), distance_map(),
-                               atol=1e-9)
-
-
-def test_distance_map_rms_within_annulus_bounds():
-    d = distance_map()
-    r, rms = plots.radial_profile(d, CENTER, nbins=18, rmax=90.0)
-    edges = np.linspace(0, 90, 19)
-    np.testing.assert_allclose(r, 0.5 * (edges[:-1] + edges[1:]))
-    assert rms.shape == (18,) and np.all(np.isfinite(rms))
-    assert np.all(rms >= edges[:-1]) and np.all(rms <= edges[1:])
-
-
-def test_constant_map_gives_constant():
-    r, rms = plots.radial_profile(np.full(NPIX, -3.5), CENTER, nbins=10, rmax=40)
-    np.testing.assert_allclose(rms, 3.5)  # RMS, not standard deviation
-
-
-def test_default_rmax_full_sky_and_mask():
-    r, rms = plots.radial_profile(np.ones(NPIX), CENTER, nbins=9)
-    assert np.all(np.isfinite(rms))  # every pixel, up to the farthest one, is binned
-    d = distance_map()
-    assert r[-1] == pytest.approx(d.max() * (1 - 0.5 / 9))
-    mask = disc_mask(15)
-    r, rms = plots.radial_profile(np.ones(NPIX), CENTER, mask=mask, nbins=5)
-    assert r[-1] + 0.5 * (r[1] - r[0]) == pytest.approx(d[mask].max())
-    np.testing.assert_allclose(rms, 1.0)
-
-
-def test_mask_ignores_outside_pixels_and_empty_bins_are_nan():
-    d = distance_map()
-    mask = disc_mask(10)
-    m = np.where(mask, 2.0, 1e6)  # huge values outside the mask must not count
-    r, rms = plots.radial_profile(m, CENTER, mask=mask, nbins=20, rmax=20)
-    inner, outer = r < 9.5, r > 10.5
-    np.testing.assert_allclose(rms[inner], 2.0)
-    assert np.all(np.isnan(rms[outer]))
-    # a mask removing one side of the centre keeps the exact mean of m**2 per annulus
-    half = np.cos(np.radians(hp.pix2ang(NSIDE, np.arange(NPIX), lonlat=True)[0]
-                             - CENTER[0])) > 0
-    m = np.where(half, d, -1e3)
-    r, rms = plots.radial_profile(m, CENTER, mask=half, nbins=6, rmax=30)
-    edges = np.linspace(0, 30, 7)
-    for k in range(6):
-        sel = half & (d >= edges[k]) & (d < edges[k + 1])
-        assert rms[k] == pytest.approx(np.sqrt(np.mean(d[sel] ** 2)))
-
-
-def test_exact_annulus_membership_against_direct_computation(rng):
-    d = distance_map()
-    m = rng.normal(size=NPIX)
-    r, rms = plots.radial_profile(m, CENTER, nbins=7, rmax=35)
-    edges = np.linspace(0, 35, 8)
-    expected = [np.sqrt(np.mean(m[(d >= lo) & (d < hi)] ** 2))
-                for lo, hi in zip(edges[:-1], edges[1:])]
-    np.testing.assert_allclose(rms, expected, rtol=1e-12)
-
-
-def test_unseen_and_nan_pixels_are_ignored():
-    m = np.full(NPIX, 4.0)
-    m[::7] = hp.UNSEEN
-    m[3::11] = np.nan
-    r, rms = plots.radial_profile(m, CENTER, nbins=8, rmax=60)
-    np.testing.assert_allclose(rms, 4.0)
-
-
-def test_leading_dimensions(rng):
-    maps = rng.normal(size=(2, 3, NPIX)) * np.arange(1, 7).reshape(2, 3, 1)
-    mask = disc_mask(25)
-    r, rms = plots.radial_profile(maps, CENTER, mask=mask, nbins=5, rmax=25)
-    assert rms.shape == (2, 3, 5)
-    for i in range(2):
-        for s in range(3):
-            r1, one = plots.radial_profile(maps[i, s], CENTER, mask=mask, nbins=5, rmax=25)
-            np.testing.assert_array_equal(r1, r)
-            np.testing.assert_allclose(rms[i, s], one)
-
-
-def test_radial_profile_rejects_bad_input():
-    with pytest.raises(ValueError):
-        plots.radial_profile(np.ones(NPIX), CENTER, mask=np.ones(10, bool))
-    with pytest.raises(ValueError):
-        plots.radial_profile(np.ones(NPIX + 1), CENTER)
 
 
 # ------------------------------------------------------------------------------ PNGs
@@ -161,10 +69,9 @@ def test_plot_radial_profile(tmp_path, rng):
     res1 = rng.normal(size=(3, NPIX))
     res2 = rng.normal(size=(2, 3, NPIX)) * 0.3
     mask = disc_mask(20)
-    profiles = {"QUBIC only": plots.radial_profile(res1, CENTER, mask=mask, nbins=10,
-                                                   rmax=25),
-                "QUBIC + external data": plots.radial_profile(res2, CENTER, mask=mask,
-                                                              nbins=10, rmax=25)}
+    profiles = {"QUBIC only": radial_profile(res1, CENTER, mask=mask, nbins=10, rmax=25),
+                "QUBIC + external data": radial_profile(res2, CENTER, mask=mask, nbins=10,
+                                                        rmax=25)}
     path = plots.plot_radial_profile(tmp_path / "profile.png", profiles)
     check_png(path, tmp_path)
 
@@ -192,6 +99,51 @@ def test_plot_correlation_matrix(tmp_path, rng):
     check_png(path, tmp_path)
     with pytest.raises(ValueError):
         plots.plot_correlation_matrix(tmp_path / "x.png", corr, ["a"])
+
+
+def test_correlation_figures(tmp_path):
+    """C(θ) and the Stokes × sub-band matrix of qubic_cl.analysis.correlations, drawn."""
+    nside = 64
+    npix = hp.nside2npix(nside)
+    disc = np.zeros(npix, bool)
+    disc[hp.query_disc(nside, hp.ang2vec(0.0, -57.0, lonlat=True), np.radians(20))] = True
+    rng = np.random.default_rng(16)
+    maps = rng.standard_normal((2, 3, npix))
+    theta, C, err = angular_correlation(maps, disc, nbins=8, theta_max_deg=8)
+    p = plots.plot_angular_correlation(tmp_path / "c.png", theta, C.reshape(6, -1),
+                                       [f"{s} {i}" for i in range(2) for s in "IQU"],
+                                       err=err.reshape(6, -1))
+    assert p.read_bytes()[:8] == PNG_SIGNATURE
+    R, labels, _ = band_correlation_matrix(maps[None].repeat(3, 0) +
+                                           rng.standard_normal((3, 2, 3, npix)), disc)
+    p = plots.plot_band_correlation_matrix(tmp_path / "R.png", R, labels)
+    assert p.read_bytes()[:8] == PNG_SIGNATURE
+    assert not list(tmp_path.glob(".*.part"))
+
+
+def test_plot_bb_spectra(tmp_path, rng):
+    ell = np.array([50.0, 80.0, 110.0])
+    D = rng.normal(size=(2, 2, 3))
+    path = plots.plot_bb_spectra(tmp_path / "bb.png", ell, {"maps": D, "residuals": D / 2},
+                                 ["150 GHz", "220 GHz"])
+    check_png(path, tmp_path)
+    with pytest.raises(ValueError, match="spectra 'x'"):
+        plots.plot_bb_spectra(tmp_path / "bad.png", ell, {"x": D[:, :, :2]}, ["a", "b"])
+    assert not (tmp_path / "bad.png").exists()
+
+
+def test_package_exports_every_figure():
+    names = {"plot_maps", "plot_radial_profile", "plot_convergence", "plot_bb_spectra",
+             "plot_bb_data_model", "plot_triangle", "plot_correlation_matrix",
+             "plot_angular_correlation", "plot_band_correlation_matrix"}
+    assert set(plots.__all__) == names
+    assert all(callable(getattr(plots, n)) for n in names)
+
+
+def test_ghz_label():
+    from qubic_cl.instrument.bands import ghz_label
+    assert ghz_label(137e9) == "137.0 GHz"   # Hz
+    assert ghz_label(148.04) == "148.0 GHz"  # GHz
 
 
 def test_overwrites_existing_file(tmp_path):
@@ -272,7 +224,7 @@ def test_plot_triangle_rejects_non_finite_samples(tmp_path, rng):
 
 def test_mass_levels_enclose_the_fractions():
     h = np.exp(-0.5 * np.add.outer(np.linspace(-4, 4, 81) ** 2, np.linspace(-4, 4, 81) ** 2))
-    levels = plots._mass_levels(h, (0.954, 0.683))
+    levels = triangle._mass_levels(h, (0.954, 0.683))
     assert len(levels) == 2 and levels[0] < levels[1]
     for lev, frac in zip(levels, (0.954, 0.683)):
         assert h[h >= lev].sum() / h.sum() == pytest.approx(frac, abs=0.01)

@@ -4,16 +4,21 @@ import warnings
 import numpy as np
 import pytest
 
-from qubic_cl.pointing import (Pointing, galactic_to_equatorial, julian_date,
-                               local_sidereal_time)
+from qubic_cl.pointing import Pointing, galactic_to_equatorial, julian_date, local_sidereal_time
 
 
 def test_random_pointing_draw_order_seed1():
     """Spec 3.3: the reference's 6 random pointings for seed 1."""
     p = Pointing.random(6, seed=1)
-    assert np.allclose(p.azimuth, [190.39056, 206.25724, 215.32742, 226.55665, 218.22638, 224.46678], atol=2e-5)
-    assert np.allclose(p.elevation, [53.36837, 57.10453, 63.61083, 53.11273, 61.71069, 41.27319], atol=2e-5)
-    assert np.allclose(p.pitch, [73.60281, 316.12228, 9.85953, 241.36830, 150.22973, 201.12834], atol=2e-5)
+    assert np.allclose(p.azimuth,
+                       [190.39056, 206.25724, 215.32742, 226.55665, 218.22638, 224.46678],
+                       atol=2e-5)
+    assert np.allclose(p.elevation,
+                       [53.36837, 57.10453, 63.61083, 53.11273, 61.71069, 41.27319],
+                       atol=2e-5)
+    assert np.allclose(p.pitch,
+                       [73.60281, 316.12228, 9.85953, 241.36830, 150.22973, 201.12834],
+                       atol=2e-5)
     assert np.array_equal(p.angle_hwp, [90, 0, 90, 75, 15, 15])
     assert np.array_equal(p.time, np.arange(6.0))
 
@@ -42,7 +47,7 @@ def test_rotations_orthogonal_and_from_rotations():
 
 
 def test_g2e_vs_astropy():
-    astropy = pytest.importorskip("astropy")
+    pytest.importorskip("astropy")
     from astropy import units as u
     from astropy.coordinates import SkyCoord
     rng = np.random.default_rng(0)

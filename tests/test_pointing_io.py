@@ -1,4 +1,4 @@
-"""HDF5 pointing files (README decision 3): exact round trip, layout, atomic writes, errors."""
+"""HDF5 pointing files: exact round trip, layout, atomic writes, errors."""
 import os
 
 import h5py

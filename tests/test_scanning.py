@@ -6,10 +6,21 @@ import healpy as hp
 import numpy as np
 import pytest
 
-from qubic_cl.pointing import (DEFAULT_DATE, SITE_LATITUDE, SITE_LONGITUDE, Pointing,
-                               galactic_to_equatorial, julian_date)
-from qubic_cl.scanning import (patch_summary, pointing_summary, radec_to_azel,
-                               repeat_pointing, sweeping_pointing)
+from qubic_cl.pointing import (
+    DEFAULT_DATE,
+    SITE_LATITUDE,
+    SITE_LONGITUDE,
+    Pointing,
+    galactic_to_equatorial,
+    julian_date,
+)
+from qubic_cl.scanning import (
+    patch_summary,
+    pointing_summary,
+    radec_to_azel,
+    repeat_pointing,
+    sweeping_pointing,
+)
 
 PATCH_GAL = (316.44762, -58.75808)   # (RA, DEC) = (0, -57) in galactic (spec 3.4)
 
@@ -78,7 +89,8 @@ def test_repeat_directions_redrawn():
 
 
 def test_repeat_seeds():
-    a, b, c = repeat_pointing(300, seed=3), repeat_pointing(300, seed=3), repeat_pointing(300, seed=4)
+    a, b, c = (repeat_pointing(300, seed=3), repeat_pointing(300, seed=3),
+               repeat_pointing(300, seed=4))
     assert np.array_equal(a.azimuth, b.azimuth) and np.array_equal(a.pitch, b.pitch)
     assert not np.allclose(a.azimuth, c.azimuth)
 
@@ -192,8 +204,10 @@ def test_sweep_random_hwp_seed(sweep):
     np.random.set_state(state)
     a = sweeping_pointing(duration=1, hwp_stepsize=30, seed=5)
     assert np.array_equal(a.angle_hwp, ref)
-    assert np.array_equal(a.angle_hwp, sweeping_pointing(duration=1, hwp_stepsize=30, seed=5).angle_hwp)
-    assert not np.array_equal(a.angle_hwp, sweeping_pointing(duration=1, hwp_stepsize=30, seed=6).angle_hwp)
+    assert np.array_equal(a.angle_hwp,
+                          sweeping_pointing(duration=1, hwp_stepsize=30, seed=5).angle_hwp)
+    assert not np.array_equal(a.angle_hwp,
+                              sweeping_pointing(duration=1, hwp_stepsize=30, seed=6).angle_hwp)
 
 
 def test_sweep_stepped_hwp():

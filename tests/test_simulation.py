@@ -4,7 +4,8 @@ import numpy as np
 from qubic_cl.config import SimulationConfig
 from qubic_cl.noise import noise_tod
 from qubic_cl.operators.acquisition import polychromatic_acquisition
-from qubic_cl.simulation import estimate, make_pointing, run_simulation
+from qubic_cl.scanning import pointing_from_config
+from qubic_cl.simulation import estimate, run_simulation
 
 
 def small_config(**noise):
@@ -21,8 +22,8 @@ def small_config(**noise):
 def test_noiseless_tod_is_h_of_submaps():
     cfg = small_config(enabled=False)
     sim = run_simulation(cfg, progress=False, log=lambda *a: None)
-    p = make_pointing(cfg)
-    for band, r in sim.bands.items():
+    p = pointing_from_config(cfg)
+    for r in sim.bands.values():
         H = polychromatic_acquisition(r.instrument, p, cfg.nside, r.subbands,
                                       per_subfrequency_maps=True, dtype=np.float64)
         ref = H(r.submaps)

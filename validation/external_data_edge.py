@@ -19,7 +19,8 @@ import numpy as np
 
 from qubic_cl.config import SimulationConfig
 from qubic_cl.mapmaking.pipeline import reconstruct
-from qubic_cl.plots import plot_radial_profile, radial_profile
+from qubic_cl.mapmaking.profiles import radial_profile
+from qubic_cl.plots import plot_radial_profile
 from qubic_cl.scanning import patch_summary
 from qubic_cl.simulation import run_simulation
 
@@ -37,15 +38,14 @@ def main():
     cfg.bands.nsub, cfg.bands.nrec = 4, 1
     cfg.mapmaking.tol = 1e-6
     sim = run_simulation(cfg, progress=False, log=lambda *a: None)
-    tods = {b: (r.tod, r.sigma) for b, r in sim.bands.items()}
-    true = {b: r.true_maps for b, r in sim.bands.items()}
     profiles, results = {}, {}
     ok_norm = True
     for est in ("generic", "none", "patch"):
-        cfg.mapmaking.external = est
-        rec = reconstruct(cfg, sim.pointing, tods, true, progress=False, log=lambda *a: None)
+        cfg.mapmaking.estimator = est
+        rec = reconstruct(cfg, sim.pointing, sim.tods(), sim.true_maps(), progress=False,
+                          log=lambda *a: None)
         results[est] = rec
-    patch = patch_summary(results["generic"].coverage, 0.2)
+    patch = patch_summary(results["generic"].coverage, cfg.mapmaking.coverage_cut)
     center, radius = patch["center_galactic"], patch["radius"]
     ok = True
     print(f"patch centre (l, b) = ({center[0]:.2f}, {center[1]:.2f}) deg, 20%-coverage "
@@ -69,7 +69,8 @@ def main():
             print(f"    {s}       " + " ".join(f"{x:7.3f}" for x in row))
         print("    max/inner ratio I, Q, U: " + ", ".join(f"{g:.2f}" for g in growth))
         growth_norm = np.nanmax(normalized, axis=-1) / normalized[:, 0]
-        print("    same for RMS / <1/sqrt(coverage)>: " + ", ".join(f"{g:.2f}" for g in growth_norm))
+        print("    same for RMS / <1/sqrt(coverage)>: "
+              + ", ".join(f"{g:.2f}" for g in growth_norm))
         if est == "generic":
             ok_norm &= bool(np.all(growth_norm <= 2.0))
         elif est == "patch":

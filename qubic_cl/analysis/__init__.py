@@ -1,21 +1,68 @@
-"""Analysis: NaMaster spectra, covariances, likelihood and sampling (spec 8).
+"""Analysis: NaMaster spectra, covariances, likelihood and sampling, the noise
+Monte-Carlo and the four-case forecast (spec 8).
 
-Each module adds its public names below (one import line per module)."""
-from .correlations import (angular_correlation, band_correlation_matrix, band_labels,
-                           first_zero_crossing, plot_angular_correlation,
-                           plot_band_correlation_matrix)
-from .likelihood import (PAPER_FSKY, FisherResult, GaussianLikelihood, Parameter,
-                         ParameterSet, SampleResult, cholesky, covariance, data_vector,
-                         fisher, noise_covariance, sample, sample_variance_covariance,
-                         upper_triangle)
-from .model import (PARAM_DEFAULTS, PARAM_NAMES, SkyModel, reference_ell_eff,
-                    tophat_windows)
-from .spectra import Binning, CrossSpectra, effective_fsky, make_mask, spectrum_pairs
+Each module adds its public names below (one import statement per module)."""
+from .cases import (
+    CASES,
+    PAPER_ORDER,
+    PAPER_SIGMA_R,
+    Case,
+    case_config,
+    check_nrec,
+    fiducial,
+    parameter_config,
+    small_config,
+)
+from .correlations import (
+    angular_correlation,
+    band_correlation_matrix,
+    band_labels,
+    first_zero_crossing,
+)
+from .covmat import (
+    PAPER_FSKY,
+    check_sizes,
+    cholesky,
+    covariance,
+    data_vector,
+    noise_covariance,
+    positive_spectra,
+    sample_variance_covariance,
+    spectra_covariance,
+)
+from .fisher_matrix import FisherResult, fisher
+from .forecast import run_forecast
+from .likelihood import GaussianLikelihood, SampleResult, sample
+from .model import PARAM_DEFAULTS, PARAM_NAMES, SkyModel, reference_ell_eff, tophat_windows
+from .montecarlo import (
+    check_output_folder,
+    load_realizations,
+    noise_config,
+    noise_maps,
+    realization_seeds,
+    run_noise_realizations,
+)
+from .noise_study import neighbour_correlation, noise_characterisation
+from .priors import Parameter, ParameterSet
+from .report import write_report
+from .spectra import (
+    Binning,
+    CrossSpectra,
+    effective_fsky,
+    full_from_upper,
+    make_mask,
+    spectrum_pairs,
+    upper_triangle,
+)
 
-__all__ = ["angular_correlation", "band_correlation_matrix", "band_labels",
-           "first_zero_crossing", "plot_angular_correlation", "plot_band_correlation_matrix",
-           "Binning", "CrossSpectra", "effective_fsky", "make_mask", "spectrum_pairs",
-           "PAPER_FSKY", "FisherResult", "GaussianLikelihood", "Parameter", "ParameterSet",
-           "SampleResult", "cholesky", "covariance", "data_vector", "fisher",
-           "noise_covariance", "sample", "sample_variance_covariance", "upper_triangle",
-           "PARAM_DEFAULTS", "PARAM_NAMES", "SkyModel", "reference_ell_eff", "tophat_windows"]
+__all__ = ["CASES", "PAPER_FSKY", "PAPER_ORDER", "PAPER_SIGMA_R", "PARAM_DEFAULTS", "PARAM_NAMES",
+           "Binning", "Case", "CrossSpectra", "FisherResult", "GaussianLikelihood", "Parameter",
+           "ParameterSet", "SampleResult", "SkyModel", "angular_correlation",
+           "band_correlation_matrix", "band_labels", "case_config", "check_nrec",
+           "check_output_folder", "check_sizes", "cholesky", "covariance", "data_vector",
+           "effective_fsky", "fiducial", "first_zero_crossing", "fisher", "full_from_upper",
+           "load_realizations", "make_mask", "neighbour_correlation", "noise_characterisation",
+           "noise_config", "noise_covariance", "noise_maps", "parameter_config", "positive_spectra",
+           "realization_seeds", "reference_ell_eff", "run_forecast", "run_noise_realizations",
+           "sample", "sample_variance_covariance", "small_config", "spectra_covariance",
+           "spectrum_pairs", "tophat_windows", "upper_triangle", "write_report"]

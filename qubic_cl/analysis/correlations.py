@@ -10,15 +10,17 @@ Two statistics characterise the noise of the reconstructed sub-band maps on the 
 Conventions: maps ``(..., npix)`` HEALPix RING (e.g. ``(nrec, 3, npix)`` in µK_CMB, or
 ``(nreal, nrec, 3, npix)`` with realisations first); ``mask`` bool ``(npix,)``, True on
 the patch; angles in degrees. Pixels that are NaN, ±inf or healpy UNSEEN are left out,
-map by map.
+map by map. The figures of both statistics are in :mod:`qubic_cl.plots.correlations`.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["angular_correlation", "first_zero_crossing", "band_correlation_matrix",
-           "band_labels", "plot_angular_correlation", "plot_band_correlation_matrix"]
+from ..instrument.bands import ghz_label
+
+__all__ = ["angular_correlation", "band_correlation_matrix", "band_labels",
+           "first_zero_crossing"]
 
 STOKES = ("I", "Q", "U")
 _UNSEEN = -1.6375e30  # healpy.UNSEEN
@@ -325,10 +327,9 @@ def first_zero_crossing(theta, C):
 def band_labels(nrec: int, nus=None):
     """Labels of the Stokes-major (3·nrec) axis: "I 137.0 GHz" (``nus`` in GHz, or Hz
     above 1e6), or "I band 0" without ``nus``."""
-    from ..plots import _ghz
     if nus is not None and len(nus) != nrec:
         raise ValueError(f"nus must have {nrec} entries, got {len(nus)}")
-    return [f"{s} {_ghz(nus[i]):.1f} GHz" if nus is not None else f"{s} band {i}"
+    return [f"{s} {ghz_label(nus[i])}" if nus is not None else f"{s} band {i}"
             for s in STOKES for i in range(nrec)]
 
 
@@ -426,52 +427,3 @@ def band_correlation_matrix(maps, mask, nus=None, noise_rms=None, njack: int = 1
     err = _jackknife(R, jk)
     np.fill_diagonal(err, 0.0)
     return R, labels, err
-
-
-# --------------------------------------------------------------------------- figures
-
-def plot_angular_correlation(path, theta, C, labels, err=None,
-                             ylabel: str = "C(θ) / C(0)", title: str | None = None):
-    """C(θ) curves, one per label, with optional error bars and a zero line.
-
-    theta (n,) [deg] as from :func:`angular_correlation`; C (nlines, n) or (n,) (any
-    leading shape is flattened into lines); labels: nlines strings; err like C. The
-    first zero crossing of each line is marked. Writes the PNG atomically, returns path.
-    """
-    from ..plots import _figure, _save
-    theta = np.asarray(theta, dtype=np.float64)
-    C = np.asarray(C, dtype=np.float64).reshape(-1, theta.size)
-    labels = [str(lab) for lab in labels]
-    if len(labels) != C.shape[0]:
-        raise ValueError(f"labels must have {C.shape[0]} entries, got {len(labels)}")
-    if err is not None:
-        err = np.asarray(err, dtype=np.float64).reshape(C.shape)
-    fig = _figure((6.0, 4.0))
-    ax = fig.subplots()
-    for k, (c, lab) in enumerate(zip(C, labels)):
-        color = f"C{k % 10}"
-        if err is None:
-            ax.plot(theta, c, color=color, marker="o", ms=2.5, label=lab)
-        else:
-            ax.errorbar(theta, c, yerr=err[k], color=color, marker="o", ms=2.5,
-                        capsize=1.5, label=lab)
-        z = first_zero_crossing(theta, c)
-        if np.isfinite(z):
-            ax.axvline(z, color=color, ls=":", lw=0.8)
-    ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xlabel("θ [deg]")
-    ax.set_ylabel(ylabel)
-    ax.grid(True, alpha=0.3)
-    if labels:
-        ax.legend(fontsize=7, ncol=max(1, len(labels) // 8))
-    if title:
-        ax.set_title(title)
-    return _save(fig, path)
-
-
-def plot_band_correlation_matrix(path, R, labels, title: str | None =
-                                 "noise correlation, Stokes × sub-band"):
-    """The matrix of :func:`band_correlation_matrix`, drawn by
-    :func:`qubic_cl.plots.plot_correlation_matrix`."""
-    from ..plots import plot_correlation_matrix
-    return plot_correlation_matrix(path, R, labels, title=title)

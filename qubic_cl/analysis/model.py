@@ -8,21 +8,23 @@ For maps i ≤ j at frequencies ν_i, ν_j (spectra in row-major upper-triangle 
              + A_s f_s(ν_i) f_s(ν_j) Δ_s^{q_s(ν_i, ν_j)} (ℓ/ℓ_p)^{α_s}
              + ε √(|A_d||A_s|) [f_d(ν_i) f_s(ν_j) + f_s(ν_i) f_d(ν_j)] (ℓ/ℓ_p)^{(α_d+α_s)/2}
 
-with ℓ_p = 80, f_d the modified black body (T_d = 20 K, ν₀ = 353 GHz, correct form,
-gotcha 13) and f_s the synchrotron power law (ν₀ = 23 GHz), both in K_CMB and equal to 1
+with ℓ_p = 80, f_d the modified black body (T_d = 20 K, ν₀ = 353 GHz, in its correct
+form (e^{hν₀/kT} − 1)/(e^{hν/kT} − 1) (ν/ν₀)^{1+β}: the paper prints the exponential ratio
+inverted) and f_s the synchrotron power law (ν₀ = 23 GHz), both in K_CMB and equal to 1
 at ν₀, so A_d, A_s are the D_ℓ amplitudes [µK²] at ν₀ and ℓ = 80.
 
-Decorrelation (our choice; the reference's HEAD model has none, PAPER-ERA fixes Δ_d = 1):
-the BICEP/Keck form q(ν_i, ν_j) = [ln(ν_i/ν_j) / ln(ν_a/ν_b)]², i.e. Δ is the correlation
-coefficient between the pivot frequencies (ν_a, ν_b) = (217, 353) GHz for dust and
+Decorrelation (our choice; the reference's current model has none, the code of the paper
+fixes Δ_d = 1): the BICEP/Keck form q(ν_i, ν_j) = [ln(ν_i/ν_j) / ln(ν_a/ν_b)]², i.e. Δ is
+the correlation coefficient between the pivot frequencies (ν_a, ν_b) = (217, 353) GHz for dust and
 (23, 33) GHz for synchrotron, ℓ-independent. Auto-spectra are unaffected; Δ = 1 means no
 decorrelation (the cross-spectrum is then √(auto_i auto_j)). The dust–synchrotron term is
 not decorrelated.
 
-CMB templates (decision 8, gotcha 18): ``qubic_cl.sky.cmb_spectra()`` BB C_ℓ indexed by
-the true ℓ, C^BB = A_lens · lensed_BB + r · tensor_BB. ``template_grid='reference'``
-reproduces the reference's abscissae ``np.linspace(1, 4001, 4000)`` for the first 4000
-entries (an off-by-≈1 shift in ℓ) for comparisons.
+CMB templates: ``qubic_cl.sky.cmb_spectra()`` BB C_ℓ (camb, Planck 2018 parameters)
+indexed by the true ℓ, C^BB = A_lens · lensed_BB + r · tensor_BB.
+``template_grid='reference'`` reproduces the reference's abscissae
+``np.linspace(1, 4001, 4000)`` for the first 4000 entries (an off-by-≈1 shift in ℓ) for
+comparisons.
 
 Binning: either the bin effective ℓ (default; every term evaluated at ℓ_eff, the
 reference's choice: C interpolated linearly at ℓ_eff, then D = ℓ_eff(ℓ_eff+1)C/2π), or
@@ -97,8 +99,8 @@ class SkyModel:
     windows : (nbins, lmax+1) bandpower windows acting on C_ℓ (module doc), optional.
     T_d, nu0_d, nu0_s : dust temperature [K] and SED reference frequencies [Hz].
     decorr_pivots_d, decorr_pivots_s : (ν_a, ν_b) [Hz] at which Δ_d, Δ_s are defined.
-    template_grid : 'true' (default, decision 8) or 'reference' (linspace(1, 4001, 4000)
-        abscissae, gotcha 18).
+    template_grid : 'true' (default: C_ℓ indexed by the true ℓ) or 'reference' (the
+        reference's abscissae linspace(1, 4001, 4000), off by ≈ 1 in ℓ).
     ell_pivot : ℓ of the foreground amplitudes (80).
 
     Calling the model: ``model(params)`` with params (nparams,) or (nwalk, nparams) in

@@ -9,16 +9,23 @@ run continues where it stopped and never recomputes a finished realisation.
 File content: ``maps`` (nrec, 3, npix) float32 [µK_CMB] (the noise maps = residuals,
 0 outside the unknowns), ``seenpix`` (npix,) bool, ``nus`` (nrec,) [Hz], ``fwhm``
 (nrec,) [rad], ``seed_noise``, ``seed_planck``, ``niter``, ``converged``.
+
+``noise_maps`` runs the realisations of one nrec in ``<out>/noise_nrec<n>`` (the forecast
+and the noise study share them); ``check_output_folder`` keeps such a folder to one
+simulation set-up.
 """
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
 
+from ..config import RENAMED
+
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
-           "load_realizations"]
+           "load_realizations", "noise_maps", "check_output_folder"]
 
 
 def realization_seeds(seed: int, k: int) -> tuple:
@@ -41,9 +48,8 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     """Compute the missing realisations 0..nreal-1 into ``out``; returns all their paths."""
     from tqdm import tqdm
 
+    from ..end_to_end import simulate_and_reconstruct
     from ..io import save_npz
-    from ..mapmaking.pipeline import reconstruct
-    from ..simulation import run_simulation
     if not isinstance(nreal, int) or nreal < 1:
         raise ValueError(f"nreal: must be an integer >= 1 (got {nreal!r})")
     out = Path(out)
@@ -52,13 +58,9 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     todo = [k for k, p in enumerate(paths) if not p.is_file()]
     if len(todo) < nreal:
         log(f"  {nreal - len(todo)} of {nreal} noise realisations already done in {out}")
-    npix = 12 * cfg.nside ** 2
     for k in tqdm(todo, desc="noise realisations", unit="real", disable=not progress):
         c = noise_config(cfg, k)
-        sim = run_simulation(c, progress=False, log=lambda *a: None)
-        tods = {b: (r.tod, r.sigma) for b, r in sim.bands.items()}
-        zero = {b: np.zeros((c.bands.nrec, 3, npix)) for b in sim.bands}
-        rec = reconstruct(c, sim.pointing, tods, zero, progress=False, log=lambda *a: None)
+        _, rec = simulate_and_reconstruct(c)             # no progress bars, silent
         save_npz(paths[k], maps=rec.maps.astype(np.float32), seenpix=rec.seenpix,
                  nus=rec.nus, fwhm=rec.fwhm, seed_noise=c.noise.seed,
                  seed_planck=c.mapmaking.seed_planck, niter=rec.niter,
@@ -80,3 +82,53 @@ def load_realizations(paths) -> dict:
             seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
     return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
                 seed_planck=np.array(seeds))
+
+
+def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:
+    """The ``cfg.analysis.nreal`` noise realisations of ``cfg`` with ``nrec`` maps per band,
+    computed where missing into ``<out>/noise_nrec<nrec>`` (shared by every user of that
+    folder); returns them stacked (:func:`load_realizations`)."""
+    c = copy.deepcopy(cfg)
+    c.bands.nrec = nrec
+    c.validate()
+    paths = run_noise_realizations(c, cfg.analysis.nreal, Path(out) / f"noise_nrec{nrec}",
+                                   progress=progress, log=log)
+    return load_realizations(paths)
+
+
+def _fingerprint(cfg) -> dict:
+    d = cfg.to_dict()
+    d.pop("analysis")
+    d.pop("output")
+    return json.loads(json.dumps(d))
+
+
+def check_output_folder(cfg, out):
+    """Make sure the folder ``out`` holds (parts of) a Monte-Carlo and forecast of this
+    simulation set-up (every key but ``analysis`` and ``output``), or nothing: records the
+    set-up in ``forecast_config.json`` on first use, ValueError naming the differing keys
+    when it holds another one."""
+    from ..io import save_text
+    out = Path(out)
+    f = out / "forecast_config.json"
+    mine = _fingerprint(cfg)
+    if f.is_file():
+        theirs = json.loads(f.read_text())
+        for (section, old), new in RENAMED.items():     # records of earlier versions
+            if old in theirs.get(section, {}):
+                theirs[section][new] = theirs[section].pop(old)
+        if theirs != mine:
+            diff = sorted(_diff_keys(theirs, mine))
+            raise ValueError(f"{out} holds a forecast of another configuration (differs in "
+                             f"{', '.join(diff[:6])}); use another output folder")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        save_text(f, json.dumps(mine, indent=1))
+
+
+def _diff_keys(a, b, prefix=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in set(a) | set(b):
+            yield from _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+    elif a != b:
+        yield prefix.rstrip(".")

@@ -2,7 +2,7 @@
 ``qubic-cl noise``.
 
 For each nrec (maps per physical band), the noise-only Monte-Carlo realisations of
-``montecarlo.run_noise_realizations`` (shared with the forecast: ``<output>/forecast/
+``montecarlo.noise_maps`` (shared with the forecast: ``<output>/forecast/
 noise_nrec<n>/``) give, on the patch (seenpix):
 
 * C(θ)/C(0) of every map and Stokes parameter, averaged over realisations, with the
@@ -47,22 +47,22 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
     (the forecast's folder, whose noise realisations are reused)."""
     from ..config import ConfigError
     from ..io import save_npz
-    from .correlations import (angular_correlation, band_correlation_matrix,
-                               first_zero_crossing, plot_angular_correlation,
-                               plot_band_correlation_matrix)
-    from .forecast import _check_folder, _noise_maps, check_nrec
+    from ..plots import plot_angular_correlation, plot_band_correlation_matrix
+    from .cases import check_nrec
+    from .correlations import angular_correlation, band_correlation_matrix, first_zero_crossing
+    from .montecarlo import check_output_folder, noise_maps
     cfg.validate()
-    nrecs = sorted(set(int(n) for n in nrecs))
+    nrecs = sorted({int(n) for n in nrecs})
     for n in nrecs:
         if not 1 <= n <= 5:
             raise ConfigError(f"nrec: must be in [1, 5] (got {n})")
         check_nrec(cfg, n, f"nrec = {n}")
     out = Path(cfg.output) / "forecast" if out is None else Path(out)
-    _check_folder(cfg, out)
+    check_output_folder(cfg, out)
     results = {}
     for n in nrecs:
         log(f"noise Monte-Carlo, nrec {n} per band ({cfg.analysis.nreal} realisations)")
-        data = _noise_maps(cfg, n, out, progress, log)
+        data = noise_maps(cfg, n, out, progress, log)
         maps, seen, nus = data["maps"].astype(np.float64), data["seenpix"], data["nus"]
         nmaps = maps.shape[1]
         theta, C, err = angular_correlation(maps, seen, nbins=nbins,
@@ -93,6 +93,6 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
             for nu, zrow in zip(nus, zero)))
         if n >= 2:
             log("  neighbouring sub-bands correlation I/Q/U: " +
-                "/".join(f"{v:+.2f}" for v in neigh) +
-                f"; largest |Stokes x Stokes| correlation {results[n]['max_abs_stokes_correlation']:.2f}")
+                "/".join(f"{v:+.2f}" for v in neigh) + "; largest |Stokes x Stokes| "
+                f"correlation {results[n]['max_abs_stokes_correlation']:.2f}")
     return results

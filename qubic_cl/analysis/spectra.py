@@ -26,6 +26,7 @@ Conventions
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +35,8 @@ import healpy as hp
 import numpy as np
 import pymaster as nmt
 
-__all__ = ["Binning", "CrossSpectra", "effective_fsky", "make_mask", "spectrum_pairs"]
+__all__ = ["Binning", "CrossSpectra", "effective_fsky", "full_from_upper", "make_mask",
+           "spectrum_pairs", "upper_triangle"]
 
 _SPIN2_ORDER = ("EE", "EB", "BE", "BB")
 
@@ -107,6 +109,34 @@ def effective_fsky(mask) -> float:
 def spectrum_pairs(nmaps: int) -> list[tuple[int, int]]:
     """Upper-triangle pairs (i, j), i <= j, row-major: the likelihood's spectrum order."""
     return [(i, j) for i in range(nmaps) for j in range(i, nmaps)]
+
+
+def upper_triangle(spectra) -> np.ndarray:
+    """(…, nmaps, nmaps, nbins) symmetric spectra (the reference's storage, spec 8.2) →
+    (…, nspec, nbins) in row-major upper-triangle order."""
+    s = np.asarray(spectra, float)
+    if s.ndim < 3 or s.shape[-2] != s.shape[-3]:
+        raise ValueError(f"spectra: need (..., nmaps, nmaps, nbins) (got {s.shape})")
+    i, j = np.triu_indices(s.shape[-2])
+    return s[..., i, j, :]
+
+
+def full_from_upper(spectra) -> np.ndarray:
+    """(…, nspec, nbins) row-major upper-triangle spectra → (…, nmaps, nmaps, nbins)
+    symmetric spectra, nspec = nmaps (nmaps + 1) / 2; the inverse of :func:`upper_triangle`."""
+    s = np.asarray(spectra, float)
+    if s.ndim < 2:
+        raise ValueError(f"spectra: need (..., nspec, nbins) (got {s.shape})")
+    nspec = s.shape[-2]
+    nmaps = int(round((math.sqrt(8 * nspec + 1) - 1) / 2))
+    if nmaps * (nmaps + 1) // 2 != nspec:
+        raise ValueError(f"spectra: {nspec} spectra is not n(n+1)/2 for any n")
+    full = np.empty(s.shape[:-2] + (nmaps, nmaps, s.shape[-1]))
+    i, j = np.triu_indices(nmaps)
+    full[..., i, j, :] = s
+    full[..., j, i, :] = s
+    return full
+
 
 
 # --------------------------------------------------------------------------------------
@@ -402,13 +432,6 @@ class CrossSpectra:
         """(nmaps, nmaps, nbins) symmetric BB D_ℓ [µK²] (element [3] of the decoupled
         spin-2 × spin-2 output, order EE, EB, BE, BB; spec 8.1)."""
         return self.compute_all(maps)["BB"]
-
-    @staticmethod
-    def flatten(D: np.ndarray) -> np.ndarray:
-        """(nmaps, nmaps, nbins) → (npairs, nbins) in :func:`spectrum_pairs` order."""
-        n = D.shape[0]
-        iu = np.triu_indices(n)
-        return D[iu]
 
     def expected(self, cl_ee, cl_bb, i: int = 0, j: int = 0, cl_eb=None) -> dict:
         """Expected decoupled D_ℓ of a pair for input C_ℓ^EE, C_ℓ^BB (ℓ = 0..) [µK²]:

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BANDS", "check_band", "compute_freq", "SubBands", "sub_bands"]
+__all__ = ["BANDS", "check_band", "compute_freq", "SubBands", "sub_bands", "ghz_label"]
 
 #: physical bands [GHz] and their full relative bandwidth
 BANDS = (150, 220)
@@ -21,6 +21,12 @@ def check_band(band) -> int:
     if b not in BANDS or b != band:
         raise ValueError(f"band: must be one of {BANDS} (GHz), got {band!r}")
     return b
+
+
+def ghz_label(nu) -> str:
+    """``nu`` as "137.0 GHz": ``nu`` in GHz, or in Hz when above 1e6."""
+    nu = float(nu)
+    return f"{nu / 1e9 if nu > 1e6 else nu:.1f} GHz"
 
 
 def compute_freq(band, nfreq: int, relative_bandwidth: float = RELATIVE_BANDWIDTH):
@@ -50,7 +56,7 @@ class SubBands:
     nrec : number of reconstructed sub-bands in this band; group i holds the
         sub-frequencies [i·fsub, (i+1)·fsub).
     rule : 'trapezoid' (nodes at the band edges, trapezoid weights; default, the paper)
-        or 'midpoint' (centres and widths of nsub log intervals; HEAD).
+        or 'midpoint' (centres and widths of nsub log intervals; the current reference code).
     """
 
     band: int
@@ -58,6 +64,17 @@ class SubBands:
     dnu: np.ndarray
     nrec: int
     rule: str
+
+    @classmethod
+    def from_config(cls, cfg, band: int, reconstruction: bool = False) -> SubBands:
+        """The sub-bands of ``band`` [GHz] in a SimulationConfig: ``bands.nsub`` and
+        ``bands.rule`` of the simulation, or with ``reconstruction`` the map-making's
+        ``mapmaking.nsub_out`` / ``rule_out`` (each defaulting to the simulation's);
+        ``bands.nrec`` reconstructed sub-bands either way."""
+        b, m = cfg.bands, cfg.mapmaking
+        if reconstruction:
+            return sub_bands(band, m.nsub_out or b.nsub, b.nrec, m.rule_out or b.rule)
+        return sub_bands(band, b.nsub, b.nrec, b.rule)
 
     @property
     def nsub(self) -> int:
@@ -74,7 +91,8 @@ class SubBands:
 
     @property
     def nu_rec(self) -> np.ndarray:
-        """(nrec,) reference frequency of each reconstructed sub-band [Hz]: plain mean of its ν_j."""
+        """(nrec,) reference frequency of each reconstructed sub-band [Hz]: plain mean of its
+        ν_j."""
         return self.nu.reshape(self.nrec, self.fsub).mean(axis=1)
 
 

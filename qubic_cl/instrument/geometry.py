@@ -97,7 +97,7 @@ class FocalPlane:
         x, y, z = self.center.T
         return np.arctan2(np.hypot(x, y), z)
 
-    def subset(self, selection) -> "FocalPlane":
+    def subset(self, selection) -> FocalPlane:
         """The detectors selected by ``selection`` (index array, slice or boolean mask)."""
         sel = np.arange(self.ndet)[selection]
         if sel.size == 0:

@@ -35,7 +35,8 @@ def unit_conversion(nu, nside: int):
     nu = np.asarray(nu, float)
     omega_pix = 4 * np.pi / (12 * nside ** 2)
     x = C.h * nu / (C.k_B * C.T_CMB)
-    return 1e-6 * 2 * omega_pix * C.h * nu ** 3 / C.c ** 2 * x * np.exp(x) / (np.expm1(x) ** 2 * C.T_CMB)
+    return (1e-6 * 2 * omega_pix * C.h * nu ** 3 / C.c ** 2 * x * np.exp(x)
+            / (np.expm1(x) ** 2 * C.T_CMB))
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,14 @@ class QubicInstrument:
     def ndet(self) -> int:
         return self.detectors.ndet
 
-    def subset(self, selection) -> "QubicInstrument":
+    @classmethod
+    def from_config(cls, cfg, band: int) -> QubicInstrument:
+        """The instrument of ``band`` [GHz] described by a SimulationConfig (kmax,
+        fraction and the first ``instrument.ndet`` packed detectors)."""
+        i = cfg.instrument
+        return cls(band, i.kmax, i.fraction, detectors=slice(0, i.ndet))
+
+    def subset(self, selection) -> QubicInstrument:
         """The same instrument restricted to ``selection`` of its detectors."""
         return QubicInstrument(self.band, self.kmax, self.fraction, horns=self.horns,
                                focal=self.detectors.subset(selection))

@@ -1,4 +1,4 @@
-"""Photon-noise NEP of every detector (spec 5.3, decision 4).
+"""Photon-noise NEP of every detector (spec 5.3).
 
 The optical load of a bolometer is the sum of the emission of the sky (CMB, atmosphere)
 and of the 18 optical components of spec 1.5, each seen through the transmissions of
@@ -13,7 +13,7 @@ Two models are available:
   monochromatic at the band centre ν₀ with the single-mode throughput of the effective
   horn area; the horns and everything after them are Planck integrals over the band
   [ν₀(1 − 1/8) − 1 mHz, ν₀(1 + 1/8) + 1 mHz].
-* ``'paper'``: the PAPER-ERA variant of the same code. In the 150 band the integrals run
+* ``'paper'``: the same code as it was in the paper's era. In the 150 band the integrals run
   from ν = 0 to 168 GHz; in the 220 band every component uses the monochromatic formula
   with its area and solid angle (the horns with the physical horn area; the
   environment, combiner, cold stop, dichroic and last filters without the secondary
@@ -21,8 +21,11 @@ Two models are available:
   takes its non-bunched part from packed detector 12, as the reference does.
 
 The atmosphere (T = 270 K, transmission 1) has the emissivity of the band being
-simulated, 0.081 at 150 GHz and 0.138 at 220 GHz (decision 4; gotcha 10.7 describes the
-reference's other choices, reproducible through ``emissivity_atm``).
+simulated, 0.081 at 150 GHz and 0.138 at 220 GHz, the physically intended values. The
+reference takes it from the scene's ``filter_nu`` instead, whatever the band: 0.138 in both
+bands in the current code; in the paper's era 0.081 in both bands for N⁻¹ and −0.0411
+(extrapolated to 150 Hz) for the noise TOD. These are reproducible through
+``emissivity_atm``.
 
 Everything is per detector: the result for a detector does not depend on which other
 detectors the instrument holds.
@@ -56,11 +59,12 @@ _EMISSIVITY_ATM = {150e9: 0.081, 220e9: 0.138}
 OMEGA_COMBINER = np.pi * (1 - np.cos(np.arctan(0.5)) ** 2)
 OMEGA_DICHROIC = OMEGA_COMBINER
 OMEGA_COLDSTOP = 0.09
-#: upper integration frequency of the PAPER-ERA 150 band [Hz]
+#: upper integration frequency of the 150 band in the paper-era reference code [Hz]
 _PAPER_NU_UP = 168e9
 #: the two band edges are moved outwards by this much [Hz] (the reference's tolerance)
 _EDGE_TOL = 1e-3
-#: packed detector whose non-bunched environment NEP the PAPER-ERA 220 band broadcasts
+#: packed detector whose non-bunched environment NEP the paper-era reference code
+#: broadcasts to every detector in the 220 band
 _PAPER_ENV_DETECTOR = 12
 #: Stefan–Boltzmann constant [W m⁻² K⁻⁴]
 _SIGMA_SB = 2 * np.pi ** 5 * C.k_B ** 4 / (15 * C.c ** 2 * C.h ** 3)
@@ -112,7 +116,8 @@ def _check_model(model):
 def photon_nep(instrument, emissivity_atm=None, model: str = "head") -> np.ndarray:
     """(ndet,) photon NEP [W/√Hz] of the detectors of ``instrument`` (spec 5.3).
 
-    ``emissivity_atm`` defaults to the band's own value (decision 4)."""
+    ``emissivity_atm`` defaults to the band's own value (0.081 at 150 GHz, 0.138 at
+    220 GHz), not to the reference's value set by the scene's ``filter_nu``."""
     return photon_noise(instrument, emissivity_atm, model).nep
 
 
@@ -196,7 +201,8 @@ class _Budget:
 
     def _band_integral(self, k, etendue, eta=None):
         """P = npol η p₄ K₁ · etendue, NEP² = 2 npol η p₅ (I₁ + η I₂) · etendue,
-        p_n = (kT)ⁿ/(c²h³), integrals over the band (HEAD) or [0, 168 GHz] (PAPER 150)."""
+        p_n = (kT)ⁿ/(c²h³), integrals over the band (model 'head') or [0, 168 GHz] (model
+        'paper', 150 band)."""
         T, npol = self.T[k], self.npol[k]
         eta = self.eta[k] if eta is None else eta
         if self.model == "head":
@@ -245,7 +251,8 @@ class _Budget:
         return np.prod(self.trans[-4:]) * DETECTOR_EFFICIENCY
 
     def _integrated(self, sky_beam):
-        """Horns and later components as Planck integrals (HEAD; PAPER 150 band)."""
+        """Horns and later components as Planck integrals (model 'head'; model 'paper' in
+        the 150 band)."""
         ib = self.ib2b
         # horns: physical horn area (all modes), seen through the combiner
         self._set(ib, self._band_integral(ib, self.S_horns * sky_beam))
@@ -256,7 +263,7 @@ class _Budget:
             self._set(k, self._band_integral(k, self.S_det * omega * self.bsec))
 
     def _paper_220(self, sky_beam):
-        """PAPER-ERA 220 band: every later component monochromatic at ν₀."""
+        """Model 'paper', 220 band: every later component monochromatic at ν₀."""
         ib = self.ib2b
         self._set(ib, self._monochromatic(ib, self.S_horns * sky_beam))
         # environment: bunching per detector, non-bunched part of packed detector 12

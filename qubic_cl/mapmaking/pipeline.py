@@ -1,29 +1,33 @@
-"""Spectral-imaging reconstruction: from dual-band TOD to nrec sub-band IQU maps.
+"""Spectral-imaging reconstruction: from dual-band TOD to nmaps sub-band IQU maps.
 
 ``reconstruct`` builds, for each band, the reconstruction acquisition (nsub_out
-sub-frequencies, nrec/2 groups, optional convolution), its N⁻¹ on the device and the
-(bandpass-corrected) TOD; chooses the unknown pixels and the external data of the
-estimator (decision 5), assembles the block-Jacobi preconditioner and solves
-A x = b by PCG (spec 7). Outputs are full-sky maps, 0 outside the unknowns.
+sub-frequencies in ``bands.nrec`` groups, optional convolution), its N⁻¹ on the device
+and the (bandpass-corrected) TOD; chooses the unknown pixels and the external data of the
+estimator, assembles the block-Jacobi preconditioner and solves A x = b by PCG.
+nrec is the number of maps per band; nmaps = nrec × the number of bands is the total.
+Outputs are full-sky maps, 0 outside the unknowns.
 
-Angular resolution (``mapmaking.convolution``, decision 7): ``none`` (δ peaks, maps at
-the instrument's native resolution), ``operator`` (H_i = Σ_j Δν_ij H_ij C_Kij with
+Angular resolution (``mapmaking.convolution``): ``none`` (δ peaks, maps at the
+instrument's native resolution), ``operator`` (H_i = Σ_j Δν_ij H_ij C_Kij with
 fwhm_K = √(fwhm_j² − min_i fwhm²); map i at the resolution of its highest frequency;
 residuals against the given true maps, smoothed to it unless sky.smoothing already
-did; pass-through kernels and full-sky unknowns with the generic estimator) and ``appendix-b`` (data simulated
-with smoothed sub-maps, no convolution in the operator; the effective resolution and
-frequency of each map are reported).
+did; pass-through kernels and full-sky unknowns with the generic estimator) and
+``appendix-b`` (data simulated with smoothed sub-maps, no convolution in the operator;
+the effective resolution and frequency of each map are reported).
 
-Estimators (``mapmaking.external``):
+Estimators (``mapmaking.estimator``):
 * ``generic`` (default): unknowns on every pixel any peak reaches (Hᵀ1 > 0 for any
   sub-frequency of any band); Planck-like data on those pixels, weight 0 inside the
   patch (coverage/max > coverage_cut) and 1/σ² outside — their noise enters the map.
   With ``convolution = "operator"`` the unknowns are the full sky: the healpy kernels
   are global, so the data depend on the sky outside the reached pixels.
 * ``fixed-outside``: unknowns on the patch only, the sky outside fixed to the true band
-  maps and subtracted from the data (the reference's variant, spec 6.3).
+  maps and subtracted from the data (the reference's variant).
 * ``none``: QUBIC alone, unknowns on every pixel reached (with ``convolution =
   "operator"`` the sky outside them, seen through the global kernels, is not modelled).
+* ``patch``: QUBIC alone, unknowns on the patch only and the sky outside ignored (the
+  naive map-maker: the signal of the peaks that fall outside the patch is aliased into
+  it, which shows the edge effect the external data remove).
 """
 from __future__ import annotations
 
@@ -33,29 +37,37 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..instrument import beams
-from ..instrument.bands import sub_bands
+from ..instrument.bands import SubBands
+from ..instrument.instrument import QubicInstrument
 from ..operators.acquisition import polychromatic_acquisition
-from ..operators.convolution import (ConvolvedMaps, GaussianConvolution, kernel_fwhm,
-                                     reconstructed_fwhm)
+from ..operators.convolution import (
+    ConvolvedMaps,
+    GaussianConvolution,
+    kernel_fwhm,
+    reconstructed_fwhm,
+)
 from ..operators.invn import InvN
-from ..sky import bandpass_correction_maps, dust_maps, subfrequency_maps, sync_maps
+from ..sky import bandpass_correction_maps
 from ..sky.maps import SMOOTHING_ITER
+from ..sky.model import foreground_sky
 from ..sky.seds import dust_sed
-from .resolution import effective_frequency, effective_fwhm, scalar_response
 from .external import external_data
 from .pcg import pcg
+from .preconditioner import BlockPreconditioner, block_diagonal
 from .problem import PixelSet, QubicBlock, SpectralImagingProblem
+from .resolution import effective_frequency, effective_fwhm, scalar_response
 
-__all__ = ["Reconstruction", "reconstruct"]
+__all__ = ["Reconstruction", "System", "build_system", "reconstruct"]
 
 
 @dataclass
 class Reconstruction:
     """Result of :func:`reconstruct`.
 
-    maps : (nrec, 3, npix) reconstructed I, Q, U [µK_CMB], 0 outside ``unknown``.
-    nus : (nrec,) reference frequencies [Hz]; fwhm : (nrec,) resolution [rad] (0: peak
-    δ-functions, no convolution). bands : (nrec,) physical band of each map.
+    maps : (nmaps, 3, npix) reconstructed I, Q, U [µK_CMB], 0 outside ``unknown``
+    (nmaps = bands.nrec × the number of bands; band 150's maps first).
+    nus : (nmaps,) reference frequencies [Hz]; fwhm : (nmaps,) resolution [rad] (0: peak
+    δ-functions, no convolution). bands : (nmaps,) physical band of each map.
     coverage : (npix,) normalised coverage (first sub-frequency of the first band).
     seenpix : (npix,) bool, coverage > coverage_cut (the patch); unknown : (npix,) bool.
     residuals : maps − true maps on ``unknown`` (0 elsewhere), or None.
@@ -77,20 +89,12 @@ class Reconstruction:
     residuals: np.ndarray | None = None
     timings: dict = field(default_factory=dict)
 
-
-def _foreground_model(cfg, sb):
-    """(nsub, 3, npix) foreground sky of the configuration's model at ``sb.nu``."""
-    from ..simulation import foreground_templates
-    dust_t, beta, sync_t = foreground_templates(cfg)
-    npix = 12 * cfg.nside ** 2
-    fg = np.zeros((sb.nsub, 3, npix))
-    if dust_t is not None:
-        fg += dust_maps(sb.nu, dust_t, beta, cfg.sky.T_d)
-    if sync_t is not None:
-        fg += sync_maps(sb.nu, sync_t, cfg.sky.beta_s)
-    if cfg.sky.smoothing:
-        fg = subfrequency_maps(sb, np.zeros((3, npix)), dust=fg, fwhm=beams.peak_fwhm(sb.nu))
-    return fg
+    def residual_rms(self) -> np.ndarray | None:
+        """(nmaps, 3) RMS of the residuals on the patch [µK_CMB], or None without
+        residuals."""
+        if self.residuals is None:
+            return None
+        return np.sqrt(np.mean(self.residuals[..., self.seenpix] ** 2, axis=-1))
 
 
 def _check_inputs(cfg, pointing, tods):
@@ -130,11 +134,11 @@ class System:
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
                 progress: bool = True, log=print) -> Reconstruction:
-    """Reconstruct the nrec sub-band maps.
+    """Reconstruct the ``bands.nrec`` sub-band maps of every band.
 
     cfg : validated SimulationConfig (instrument, bands, noise, sky model for the
     bandpass correction, mapmaking). pointing : Pointing. tods : {band: (tod (ndet,
-    nsamp) [W], sigma (ndet,) [W])}. true_maps : {band: (nrec_band, 3, npix)} if known
+    nsamp) [W], sigma (ndet,) [W])}. true_maps : {band: (nrec, 3, npix)} if known
     (needed by ``fixed-outside``, used for residuals and the external data).
     checkpoint : path of the PCG state file (resumed if present).
     """
@@ -157,39 +161,35 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     truth = sys_.truth
     residuals = None if truth is None else np.where(unknown, maps - truth, 0.0)
     return Reconstruction(maps, sys_.nus, sys_.fwhm, sys_.bands, sys_.coverage, sys_.seenpix,
-                          unknown, m.external, res.converged, res.niter, res.history, truth,
+                          unknown, m.estimator, res.converged, res.niter, res.history, truth,
                           residuals, timings)
 
 
 def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> System:
     """Everything :func:`reconstruct` needs before the PCG (same arguments); all input
     checks happen here, before any kernel runs."""
-    from ..simulation import make_instrument
-
     cfg.validate()
     _check_inputs(cfg, pointing, tods)
     m = cfg.mapmaking
-    if m.external in ("generic", "fixed-outside") and true_maps is None:
-        raise ValueError(f"mapmaking.external = {m.external!r} needs the true band maps "
+    if m.estimator in ("generic", "fixed-outside") and true_maps is None:
+        raise ValueError(f"mapmaking.estimator = {m.estimator!r} needs the true band maps "
                          "(to simulate the external data / the fixed outside sky)")
     if m.convolution == "appendix-b" and not cfg.sky.smoothing:
         raise ValueError("mapmaking.convolution = 'appendix-b' describes data simulated with "
                          "sky.smoothing = true (convolution_in without convolution_out)")
     dtype = np.dtype(cfg.precision)
-    nsub_out = m.nsub_out or cfg.bands.nsub
-    rule = m.rule_out or cfg.bands.rule
-    nrec_b = cfg.bands.nrec
+    nrec = cfg.bands.nrec
     timings = {}
 
     t = time.perf_counter()
     blocks, acqs, sbs, nus, fwhms, band_of_map = [], [], [], [], [], []
     for k, band in enumerate(cfg.bands.bands):
-        inst = make_instrument(cfg, band)
-        sb = sub_bands(band, nsub_out, nrec_b, rule)
+        inst = QubicInstrument.from_config(cfg, band)
+        sb = SubBands.from_config(cfg, band, reconstruction=True)
         conv = None
         fwhm_j = beams.peak_fwhm(sb.nu)
         if m.convolution == "operator":
-            # H_i = Σ_j Δν_ij H_ij C_Kij: one input map per sub-frequency, kernels of decision 7
+            # H_i = Σ_j Δν_ij H_ij C_Kij: one input map per sub-frequency
             acq = polychromatic_acquisition(inst, pointing, cfg.nside, sb,
                                             per_subfrequency_maps=True, dtype=dtype)
             # Pass-through kernels I + A (B_K − 1) P M (convolution module docstring):
@@ -217,7 +217,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         tod, sigma = tods[band]
         tod = np.asarray(tod, np.float64)
         if m.bandpass_correction and (cfg.sky.dust or cfg.sky.synchrotron):
-            fg = _foreground_model(cfg, sb)
+            fg = foreground_sky(cfg, sb)
             corr = bandpass_correction_maps(fg, sb)
             Hj = polychromatic_acquisition(inst, pointing, cfg.nside, sb,
                                            per_subfrequency_maps=True, dtype=dtype)
@@ -225,11 +225,11 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         n = cfg.noise
         invn = InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
                     nsamp_pad=acq.nsamp_pad, dtype=dtype)
-        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec_b, (k + 1) * nrec_b), conv))
+        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv))
         acqs.append(acq)
         sbs.append(sb)
-        band_of_map += [band] * nrec_b
-    nrec = nrec_b * len(blocks)
+        band_of_map += [band] * nrec
+    nmaps = nrec * len(blocks)
     nus = np.concatenate(nus)
     fwhm_rec = np.concatenate(fwhms)
     band_of_map = np.array(band_of_map)
@@ -244,7 +244,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     for acq in acqs:
         cov_all = acq.T(np.ones(acq.shapeout)).reshape(acq.nmap, 3, -1)[:, 0].sum(axis=0)
         reached |= cov_all > 0
-    if m.convolution == "operator" and m.external == "generic":
+    if m.convolution == "operator" and m.estimator == "generic":
         # H C depends on the sky far outside the pixels the peaks reach: the healpy
         # kernels C_K are band-limited (ℓ ≤ 3 nside − 1) hence global, not local (a
         # plain S_K keeps ~0.74 of a one-pixel impulse and rings over the whole sphere
@@ -255,8 +255,8 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         # are therefore the full sky, the external data constraining them outside the
         # patch (fixed-outside models the outside sky through x_out instead).
         reached = np.ones_like(reached)
-    pixels = PixelSet(cfg.nside, np.flatnonzero(seenpix if m.external in ("fixed-outside", "patch")
-                                                else reached))
+    on_patch = m.estimator in ("fixed-outside", "patch")
+    pixels = PixelSet(cfg.nside, np.flatnonzero(seenpix if on_patch else reached))
     truth = None if true_maps is None else np.concatenate([true_maps[b] for b in cfg.bands.bands])
     if truth is not None and m.convolution == "operator" and not cfg.sky.smoothing:
         # the reconstructed map i is at the resolution of its highest frequency. With
@@ -268,13 +268,13 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         truth = np.array([GaussianConvolution(cfg.nside, f, iter=SMOOTHING_ITER)(t)
                           for f, t in zip(fwhm_rec, truth)])
     ext_w = ext_m = x_out = None
-    if m.external == "generic":
+    if m.estimator == "generic":
         ext = external_data(truth, band_of_map, seenpix, seed=m.seed_planck,
                             noise=m.planck_noise, beam=m.planck_beam)
         ext_w, ext_m = ext.weight, ext.maps
-    elif m.external == "fixed-outside":
+    elif m.estimator == "fixed-outside":
         x_out = truth
-    problem = SpectralImagingProblem(blocks, pixels, nrec, ext_w, ext_m, x_out)
+    problem = SpectralImagingProblem(blocks, pixels, nmaps, ext_w, ext_m, x_out)
     b = problem.b()
     timings["coverage+rhs"] = time.perf_counter() - t
 
@@ -282,13 +282,12 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     t = time.perf_counter()
     M = None
     if m.preconditioner:
-        from .preconditioner import BlockPreconditioner, block_diagonal
-        blk = np.zeros((nrec, pixels.npix, 6))
+        blk = np.zeros((nmaps, pixels.npix, 6))
         for block, acq, sb in zip(blocks, acqs, sbs):
             bd = block_diagonal(acq, np.asarray(tods[acq.instrument.band][1], np.float64))
             if block.conv is not None:        # per sub-frequency → sum over each group
                 bd = np.array([bd[sb.group == i].sum(axis=0) for i in range(sb.nrec)])
-            blk[block.maps] = bd
+            blk[block.map_slice] = bd
         if ext_w is not None:                 # external weights on the II, QQ, UU entries
             blk[..., 0] += ext_w[:, 0]
             blk[..., 3] += ext_w[:, 1]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..operators.acquisition import DualBandOperator
 from ..operators.core import Operator
 
 __all__ = ["block_diagonal", "invert_blocks", "BlockPreconditioner", "BLOCK_ENTRIES"]
@@ -70,7 +71,7 @@ def block_diagonal(acq, sigma) -> np.ndarray:
     accumulator type (float64 when the device has it), and the host multiplies by
     2^(−2e) in float64, which is exact.
     """
-    if hasattr(acq, "bands"):                       # DualBandOperator
+    if isinstance(acq, DualBandOperator):
         a150, a220 = acq.bands
         s = _check_sigma(sigma, a150.ndet + a220.ndet)
         return np.concatenate([block_diagonal(a150, s[:a150.ndet]),
@@ -79,7 +80,7 @@ def block_diagonal(acq, sigma) -> np.ndarray:
     out = np.zeros((acq.nmap, acq.npix, 6))
     if acq.npeak_total == 0:
         return out
-    dev, dt, acc = acq.device, acq.dtype, acq._acc_dtype
+    dev, dt, acc = acq.device, acq.dtype, acq.acc_dtype
     # one power of 2 bringing the largest val·g to ~1 (val <= w_dj: exp(...) <= 1)
     amp = np.abs(acq.weight).max(axis=1) / sigma
     top = float(amp.max())
@@ -89,8 +90,8 @@ def block_diagonal(acq, sigma) -> np.ndarray:
     maxhits = max(1, int(counts.sum(axis=1).max()))
     nwin = acq.nmap * acq.npix_acc
     per = nwin * 8 * acc.itemsize
-    nq = max(1, min(acq._npartials(), dev.max_alloc // per))
-    lanes = 8 * acq._vw                                   # QCL_NB · VW samples per item
+    nq = max(1, min(acq.npartials(), dev.max_alloc // per))
+    lanes = acq.samples_per_item
     partials = dev.zeros((nq, nwin * 8), acc)
     scratch = dev.zeros((nq, nwin * 4), acc)
     hit_pix = dev.empty((nq * maxhits * lanes,), np.int32)
@@ -98,7 +99,7 @@ def block_diagonal(acq, sigma) -> np.ndarray:
     hit_w = dev.empty((nq * maxhits,), dt)
     hit_map = dev.empty((nq * maxhits,), np.int32)
     k = dev.kernel(dt, "project_block_diagonal")
-    k(dev.queue, (nq,), (1,), *acq._peak_args(), dev.to_device(g, dt).data,
+    k(dev.queue, (nq,), (1,), *acq.kernel_args(), dev.to_device(g, dt).data,
       np.int32(acq.nsamp), partials.data, np.int32(acq.nmap), np.int32(acq.pix0),
       np.int32(acq.npix_acc), scratch.data, hit_pix.data, hit_s.data, hit_w.data,
       hit_map.data, np.int32(maxhits))

@@ -1,6 +1,6 @@
-"""The spectral-imaging map-making system (spec 7.2, decisions 5 and 6).
+"""The spectral-imaging map-making system.
 
-Unknowns: x of shape (nrec, 3, n), the I, Q, U of every reconstructed sub-band on a
+Unknowns: x of shape (nmaps, 3, n), the I, Q, U of every reconstructed sub-band on a
 sorted set of n RING pixels (:class:`PixelSet`); maps outside the set are 0. The system
 is A x = b with
 
@@ -64,14 +64,14 @@ class QubicBlock:
         (map_index = group) or, with ``conv``, one map per sub-frequency.
     invn : InvN of the band (same nsamp_pad as ``acq``).
     tod : (ndet, nsamp) data [W] (bandpass-corrected if asked).
-    maps : slice of the nrec reconstructed maps this band sees.
-    conv : optional ConvolvedMaps (nrec_band maps → nsub maps) and its exact transpose.
+    map_slice : slice of the nmaps reconstructed maps this band sees (its nrec maps).
+    conv : optional ConvolvedMaps (nrec maps → nsub maps) and its exact transpose.
     """
 
     acq: object
     invn: object
     tod: np.ndarray
-    maps: slice
+    map_slice: slice
     conv: object = None
 
     def __post_init__(self):
@@ -113,14 +113,15 @@ class SpectralImagingProblem:
     """A x = b of the module docstring.
 
     blocks : list of QubicBlock (one per band); pixels : PixelSet of the unknowns;
-    nrec : number of reconstructed maps; ext_weight, ext_maps : (nrec, 3, npix) or None;
-    x_out : (nrec, 3, npix) sky fixed outside the unknowns (``fixed-outside``) or None.
+    nmaps : number of reconstructed maps, all bands; ext_weight, ext_maps : (nmaps, 3,
+    npix) or None; x_out : (nmaps, 3, npix) sky fixed outside the unknowns
+    (``fixed-outside``) or None.
     """
 
-    def __init__(self, blocks, pixels: PixelSet, nrec: int, ext_weight=None, ext_maps=None,
+    def __init__(self, blocks, pixels: PixelSet, nmaps: int, ext_weight=None, ext_maps=None,
                  x_out=None):
-        self.blocks, self.pixels, self.nrec = list(blocks), pixels, int(nrec)
-        self.shape = (self.nrec, 3, pixels.n)
+        self.blocks, self.pixels, self.nmaps = list(blocks), pixels, int(nmaps)
+        self.shape = (self.nmaps, 3, pixels.n)
         self.ext_weight = None if ext_weight is None else pixels.pack(ext_weight)
         self.ext_maps = None if ext_maps is None else pixels.pack(ext_maps)
         if x_out is not None:
@@ -133,7 +134,7 @@ class SpectralImagingProblem:
         full = self.pixels.unpack(x)
         out = np.zeros_like(full)
         for blk in self.blocks:
-            out[blk.maps] += blk.hthn(full[blk.maps])
+            out[blk.map_slice] += blk.hthn(full[blk.map_slice])
         y = self.pixels.pack(out)
         if self.ext_weight is not None:
             y += self.ext_weight * x
@@ -141,11 +142,11 @@ class SpectralImagingProblem:
         return y
 
     def b(self) -> np.ndarray:
-        out = np.zeros((self.nrec, 3, self.pixels.npix))
+        out = np.zeros((self.nmaps, 3, self.pixels.npix))
         for blk in self.blocks:
-            nm = blk.maps.stop - blk.maps.start
-            xo = None if self.x_out is None else self.x_out[blk.maps]
-            out[blk.maps] += blk.rhs(nm, xo)
+            nm = blk.map_slice.stop - blk.map_slice.start
+            xo = None if self.x_out is None else self.x_out[blk.map_slice]
+            out[blk.map_slice] += blk.rhs(nm, xo)
         y = self.pixels.pack(out)
         if self.ext_weight is not None:
             y += self.ext_weight * self.ext_maps

@@ -1,5 +1,5 @@
 """Effective resolution and frequency of the reconstructed maps without convolution in
-the operator (spec 4.4, paper Appendix B; decision 7).
+the operator (spec 4.4, paper Appendix B).
 
 When the TOD are simulated from sub-maps smoothed at the peak resolution fwhm_j of each
 sub-frequency (convolution_in) but the map-making operator has no convolution
@@ -137,7 +137,7 @@ def effective_frequency(h, nu, group, sed=None) -> np.ndarray:
             continue
         target = np.sum(h_g * f) / np.sum(h_g)
 
-        def g(v):
+        def g(v, target=target):
             return float(np.asarray(sed(v), float).reshape(-1)[0]) - target
 
         order = np.argsort(nu_g)

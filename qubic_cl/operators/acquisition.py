@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import constants as C
-from ..device import get_device, real_dtype
+from ..device import get_device, real_dtype, samples_per_item
 from ..instrument import beams
 from ..instrument.bands import SubBands
 from ..instrument.instrument import QubicInstrument, check_nside
@@ -25,8 +25,6 @@ __all__ = ["Acquisition", "DualBandOperator", "polychromatic_acquisition",
            "dual_band_operator", "TRANSPOSE_MODES"]
 
 TRANSPOSE_MODES = ("deterministic", "atomic")
-#: vectors of samples per forward work-item (QCL_NB in kernels/common.cl)
-NB = 8
 
 
 class Acquisition(Operator):
@@ -64,7 +62,8 @@ class Acquisition(Operator):
         nu = np.atleast_1d(np.asarray(nu, float))
         dnu = np.atleast_1d(np.asarray(dnu, float))
         if nu.ndim != 1 or nu.shape != dnu.shape or nu.size == 0:
-            raise ValueError(f"nu, dnu: must be 1-d of equal non-zero length (got {nu.shape}, {dnu.shape})")
+            raise ValueError("nu, dnu: must be 1-d of equal non-zero length "
+                             f"(got {nu.shape}, {dnu.shape})")
         if np.any(nu <= 0) or np.any(dnu <= 0) or not np.all(np.isfinite(nu + dnu)):
             raise ValueError("nu, dnu: frequencies and widths must be finite and > 0 (Hz)")
         if np.any((nu < 1e9) | (nu > 1e13)):
@@ -79,10 +78,11 @@ class Acquisition(Operator):
         self.shapein = (3, self.npix) if self.nmap == 1 else (self.nmap, 3, self.npix)
         self.shapeout = (self.ndet, self.nsamp)
         self.device = device if device is not None else get_device()
-        self._vw = 16 if self.dtype == np.float32 else 8
-        chunk = self._vw * NB
-        self.nsamp_pad = -(-self.nsamp // chunk) * chunk
-        self._acc_dtype = self.device.acc_dtype(self.dtype)
+        #: samples one projection work-item handles; the device TOD are padded to it
+        self.samples_per_item = samples_per_item(self.dtype)
+        self.nsamp_pad = -(-self.nsamp // self.samples_per_item) * self.samples_per_item
+        #: dtype of the Hᵀ map accumulators (float64 when the device has it)
+        self.acc_dtype = self.device.acc_dtype(self.dtype)
         self._prepare()
 
     # --- host-side, time-independent preparation ------------------------------------
@@ -152,7 +152,15 @@ class Acquisition(Operator):
         pix0 = int(start[r0])
         return pix0, int(start[r1] + count[r1] - pix0)
 
-    def _peak_args(self):
+    @property
+    def nitems(self) -> int:
+        """Work-items of one projection launch: (detector, sample block) pairs."""
+        return self.ndet * self.nsamp_pad // self.samples_per_item
+
+    def kernel_args(self) -> list:
+        """The leading arguments every projection kernel takes (the device-side
+        description of the acquisition: rotations, detectors, weights, peak lists,
+        frequencies, horn-array orientation, nside)."""
         b = self._buf
         return [b["rot"].data, np.int32(self.nsamp_pad), b["det_n"].data, np.int32(self.ndet),
                 b["weight"].data, b["pk_start"].data, b["pk_code"].data, b["freq_par"].data,
@@ -172,8 +180,8 @@ class Acquisition(Operator):
         if tod_dev is None:
             tod_dev = dev.empty((self.ndet, self.nsamp_pad), self.dtype)
         k = dev.kernel(self.dtype, "project_forward")
-        k(dev.queue, (self.ndet * self.nsamp_pad // (self._vw * NB),), None,
-          *self._peak_args(), maps_dev.data, tod_dev.data)
+        with dev.timed("kernels"):
+            k(dev.queue, (self.nitems,), None, *self.kernel_args(), maps_dev.data, tod_dev.data)
         return tod_dev
 
     def transpose_device(self, tod_dev):
@@ -181,44 +189,49 @@ class Acquisition(Operator):
         (nmap, npix_acc, 4) (I, Q, U, unused) of the RING pixels
         [pix0, pix0 + npix_acc) (the only ones the peaks reach), in the accumulator dtype
         (float64 when the device supports it)."""
+        with self.device.timed("kernels"):
+            return self._transpose_launch(tod_dev)
+
+    def _transpose_launch(self, tod_dev):
         dev = self.device
         n = self.nmap * self.npix_acc * 4
-        out = dev.empty((self.nmap, self.npix_acc, 4), self._acc_dtype)
+        out = dev.empty((self.nmap, self.npix_acc, 4), self.acc_dtype)
         window = (np.int32(self.pix0), np.int32(self.npix_acc))
         if self.transpose_mode == "atomic":
             out.fill(0)
             k = dev.kernel(self.dtype, "project_transpose_atomic")
-            k(dev.queue, (self.ndet * self.nsamp_pad // (self._vw * NB),), None,
-              *self._peak_args(), tod_dev.data, out.data, *window)
+            k(dev.queue, (self.nitems,), None,
+              *self.kernel_args(), tod_dev.data, out.data, *window)
             return out
-        nq = self._npartials()
+        nq = self.npartials()
         part = getattr(self, "_partials", None)
         if part is None or part.shape[0] != nq:
-            part = self._partials = dev.empty((nq, n), self._acc_dtype)
+            part = self._partials = dev.empty((nq, n), self.acc_dtype)
         part.fill(0)
         k = dev.kernel(self.dtype, "project_transpose_partial")
-        k(dev.queue, (nq,), (1,), *self._peak_args(), tod_dev.data, part.data,
+        k(dev.queue, (nq,), (1,), *self.kernel_args(), tod_dev.data, part.data,
           np.int32(self.nmap), *window)
         r = dev.kernel(self.dtype, "reduce_partials")
         r(dev.queue, (n,), None, part.data, np.int32(nq), np.int64(n), out.data)
         return out
 
-    def _npartials(self) -> int:
+    def npartials(self) -> int:
         """Number of partial maps of the deterministic H^T: one per compute unit, as many
         as fit in a single allocation."""
-        per = self.nmap * self.npix_acc * 4 * self._acc_dtype.itemsize
+        per = self.nmap * self.npix_acc * 4 * self.acc_dtype.itemsize
         nq = self.device.compute_units
         nq = max(1, min(nq, self.device.max_alloc // per))
-        return int(min(nq, max(1, self.ndet * self.nsamp_pad // (self._vw * NB))))
+        return int(min(nq, max(1, self.nitems)))
 
     # --- host-level application -----------------------------------------------------
     def maps_to_device(self, x):
         """(3, npix) or (nmap, 3, npix) host maps → interleaved device maps (nmap, npix, 4),
         the 4th component zero (one aligned vector load per pixel in the kernel)."""
-        x = np.asarray(x).reshape(self.nmap, 3, self.npix)
-        il = np.zeros((self.nmap, self.npix, 4), self.dtype)
-        il[..., :3] = x.transpose(0, 2, 1)
-        return self.device.to_device(il)
+        with self.device.timed("transfers"):
+            x = np.asarray(x).reshape(self.nmap, 3, self.npix)
+            il = np.zeros((self.nmap, self.npix, 4), self.dtype)
+            il[..., :3] = x.transpose(0, 2, 1)
+            return self.device.to_device(il)
 
     def tod_to_device(self, y):
         """(ndet, nsamp) host TOD → padded device TOD (ndet, nsamp_pad)."""
@@ -236,9 +249,10 @@ class Acquisition(Operator):
     def window_to_maps(self, window) -> np.ndarray:
         """(nmap, npix_acc, 4) pixel-window maps from ``transpose_device`` → full-sky maps of
         ``shapein`` (zero outside the window)."""
-        out = np.zeros((self.nmap, 3, self.npix), self.dtype)
-        out[:, :, self.pix0:self.pix0 + self.npix_acc] = window[..., :3].transpose(0, 2, 1)
-        return out.reshape(self.shapein)
+        with self.device.timed("transfers"):
+            out = np.zeros((self.nmap, 3, self.npix), self.dtype)
+            out[:, :, self.pix0:self.pix0 + self.npix_acc] = window[..., :3].transpose(0, 2, 1)
+            return out.reshape(self.shapein)
 
     def coverage(self, first_only: bool = True) -> np.ndarray:
         """(npix,) coverage map: I component of Hᵀ applied to a TOD of ones (spec 3.5),
@@ -265,10 +279,11 @@ def polychromatic_acquisition(instrument: QubicInstrument, pointing: Pointing, n
 
 
 class DualBandOperator(Operator):
-    """The dual-band (DB) system of spec 4.3: nrec maps → [TOD_150; TOD_220].
+    """The dual-band system: nmaps maps → [TOD_150; TOD_220].
 
-    Input ``(nrec, 3, npix)``: the first nrec/2 maps are the 150-band sub-bands, the
-    others the 220-band ones. Output ``(ndet_150 + ndet_220, nsamp)``.
+    Input ``(nmaps, 3, npix)``, nmaps = nrec_150 + nrec_220: the first ``acq150.nmap``
+    maps are the 150-band sub-bands, the others the 220-band ones. Output
+    ``(ndet_150 + ndet_220, nsamp)``.
     """
 
     def __init__(self, acq150: Acquisition, acq220: Acquisition):
@@ -277,9 +292,9 @@ class DualBandOperator(Operator):
         if acq150.dtype != acq220.dtype:
             raise ValueError("acq150, acq220: must share the dtype")
         self.bands = (acq150, acq220)
-        self.nrec = acq150.nmap + acq220.nmap
+        self.nmaps = acq150.nmap + acq220.nmap
         self.npix, self.dtype = acq150.npix, acq150.dtype
-        self.shapein = (self.nrec, 3, self.npix)
+        self.shapein = (self.nmaps, 3, self.npix)
         self.shapeout = (acq150.ndet + acq220.ndet, acq150.nsamp)
 
     def _split(self, x):
@@ -300,6 +315,7 @@ class DualBandOperator(Operator):
 def dual_band_operator(inst150: QubicInstrument, inst220: QubicInstrument,
                        pointing: Pointing, nside: int, sub150: SubBands, sub220: SubBands,
                        **kw) -> DualBandOperator:
-    """The DB operator from the two instruments and their sub-bands (nrec = sum of both)."""
+    """The dual-band operator from the two instruments and their sub-bands (nmaps = the
+    sum of both bands' nrec)."""
     return DualBandOperator(polychromatic_acquisition(inst150, pointing, nside, sub150, **kw),
                             polychromatic_acquisition(inst220, pointing, nside, sub220, **kw))

@@ -1,6 +1,6 @@
-"""Gaussian beam convolutions of IQU maps with an exact transpose (spec 2.4, 4.3, 4.4).
+"""Gaussian beam convolutions of IQU maps with an exact transpose.
 
-The reference smooths with ``healpy.smoothing(iter=3, pol=True)`` (spec 4.4) and uses
+The reference smooths with ``healpy.smoothing(iter=3, pol=True)`` and uses
 the smoothing as its own transpose, which is only approximately true for iterated
 analysis. qubic_cl writes the smoothing as an explicit composition of healpy transforms
 and applies the exact transpose of that composition.
@@ -40,7 +40,8 @@ the HEALPix quadrature error, which grows with ℓ_in/nside; measured against
 ℓ_in = 2 nside. iter = 3 agrees with ``healpy.smoothing`` to ~1e-15. The map-making
 composes kernels (S_K applied to a map already at the smallest FWHM), and the plain S
 does not compose to the simulation's single smoothing at low nside (next paragraph):
-the map-making uses the pass-through form with iter = 3.
+the map-making uses the pass-through form with iter = 0 (2 transforms per kernel instead
+of 8; it composes to 2-8e-4 of the map RMS at nside 32, against 1-3e-4 with iter = 3).
 
 Pass-through form (``passthrough=True``). S' = I + A (B − 1) P_n(MA) M = S + (I − A P_n M):
 the part of the map the analysis does not capture (above lmax, or lost to the quadrature)
@@ -52,7 +53,7 @@ S_{√(K²+min²)} of the simulated sub-maps by ~2% of the map RMS (iter 3; 15-3
 iter 0), and a one-pixel impulse rings over the whole sphere. With S', the quadrature
 error only enters multiplied by 1 − b_ℓ (≤ 2% for QUBIC's sub-degree kernels at nside 32),
 S' → I as fwhm → 0, and S'_K S_min reproduces S_{√(K²+min²)} to ~1e-4 (see the tests);
-this is the form the map-making operator uses (decision 7).
+this is the form the map-making operator uses.
 """
 from __future__ import annotations
 
@@ -95,8 +96,9 @@ class GaussianConvolution(Operator):
     ----------
     nside : HEALPix resolution.
     fwhm : beam FWHM [rad]; 0 gives the identity (no band limit applied).
-    lmax : band limit of the transforms, default 3·nside − 1 (healpy's default and HEAD's
-        value, spec 4.4; PAPER-ERA used 2·nside).
+    lmax : band limit of the transforms, default 3·nside − 1 (healpy's default and the
+        current reference code's value, spec 4.4; the paper-era reference code used
+        2·nside).
     dtype : float32 or float64 of the returned maps (transforms always in float64).
     iter : Jacobi iterations of the analysis, default 0 (symmetric, 2 transforms);
         3 reproduces ``healpy.smoothing`` / the reference (8 transforms).
@@ -180,7 +182,8 @@ class GaussianConvolution(Operator):
 
 def kernel_fwhm(fwhm_sub, group) -> np.ndarray:
     """(nsub,) FWHM [rad] of the kernels C_{K_j} that bring each sub-frequency to the
-    resolution of its reconstructed map (spec 4.4, gotcha 12, decision 7):
+    resolution of its reconstructed map (spec 4.4; the reference code's formula, since the
+    paper's printed kernel, with the best resolution subtracted, would be imaginary):
 
         fwhm_K_j = √(fwhm_j² − min_{j'∈G_i} fwhm_{j'}²),  i = group[j].
 

@@ -29,7 +29,7 @@ class Operator:
         return a
 
     @property
-    def T(self) -> "Operator":
+    def T(self) -> Operator:
         return _Transpose(self)
 
     def aslinearoperator(self):

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device import get_device, real_dtype
+from ..device import get_device, real_dtype, vector_width
 from ..instrument.nep import DETECTOR_NEP
 from ..noise import check_int, check_one_over_f, noise_sigma, psd_shape
 from .core import Operator
@@ -74,13 +74,13 @@ class InvN(Operator):
         self.ncorr = self.coefficients.shape[1] - 1
         self.nsamp = int(nsamp)
         self.period, self.fknee, self.fslope = float(period), float(fknee), float(fslope)
-        self._vw = 16 if self.dtype == np.float32 else 8
+        self.vector_width = vector_width(self.dtype)
         if nsamp_pad is None:
             nsamp_pad = -(-self.nsamp // PAD) * PAD
         nsamp_pad = check_int(nsamp_pad, "nsamp_pad")
-        if nsamp_pad < self.nsamp or nsamp_pad % self._vw:
+        if nsamp_pad < self.nsamp or nsamp_pad % self.vector_width:
             raise ValueError(f"nsamp_pad: must be >= nsamp = {self.nsamp} and a multiple of "
-                             f"{self._vw} for {self.dtype} (got {nsamp_pad})")
+                             f"{self.vector_width} for {self.dtype} (got {nsamp_pad})")
         self.nsamp_pad = nsamp_pad
         self.shapein = self.shapeout = (self.ndet, self.nsamp)
         self.device = device if device is not None else get_device()
@@ -93,14 +93,14 @@ class InvN(Operator):
     @classmethod
     def from_instrument(cls, instrument, nsamp, period, effective_duration=None, photon=True,
                         detector_nep=DETECTOR_NEP, fknee=0.0, fslope=1.0, ncorr=10,
-                        **kw) -> "InvN":
+                        **kw) -> InvN:
         """N⁻¹ of the noise model of :func:`qubic_cl.noise.noise_tod` for ``instrument``:
         σ from :func:`qubic_cl.noise.noise_sigma` (same arguments)."""
         sigma = noise_sigma(instrument, nsamp, period, effective_duration, photon, detector_nep)
         return cls(sigma, nsamp, period, fknee, fslope, ncorr, **kw)
 
     @property
-    def T(self) -> "InvN":
+    def T(self) -> InvN:
         return self
 
     # --- device-level application ---------------------------------------------------
@@ -118,9 +118,11 @@ class InvN(Operator):
         elif out.data == tod_dev.data:
             raise ValueError("out: must not be the input array (N⁻¹ is not applied in place)")
         k = dev.kernel(self.dtype, "invn_band_toeplitz")
-        k(dev.queue, (self.ndet * self.nsamp_pad // self._vw,), None, tod_dev.data, out.data,
-          self._coef.data, self._expo.data, np.int32(self.ncorr), np.int32(self.nsamp),
-          np.int32(self.nsamp_pad))
+        nitems = self.ndet * self.nsamp_pad // self.vector_width
+        with dev.timed("kernels"):
+            k(dev.queue, (nitems,), None, tod_dev.data, out.data, self._coef.data,
+              self._expo.data, np.int32(self.ncorr), np.int32(self.nsamp),
+              np.int32(self.nsamp_pad))
         return out
 
     # --- host-level application -----------------------------------------------------

@@ -65,7 +65,8 @@ def reference_matrix(acq, interleaved: bool = False) -> sp.csr_matrix:
             row = np.broadcast_to((d * nsamp + t)[:, None], a.shape)
             for stokes, coef in enumerate((cI, cQ, cU)):
                 rows.append(row.ravel())
-                col = ((m * npix + pix) * 3 + stokes) if interleaved else ((m * 3 + stokes) * npix + pix)
+                col = (((m * npix + pix) * 3 + stokes) if interleaved
+                       else ((m * 3 + stokes) * npix + pix))
                 cols.append(col.ravel())
                 vals.append(coef.ravel())
     shape = (ndet * nsamp, acq.nmap * 3 * npix)

@@ -1,9 +1,9 @@
-"""CMB angular power spectra and Gaussian CMB maps (spec 4.5, 8.3; decision 8).
+"""CMB angular power spectra and Gaussian CMB maps (spec 4.5, 8.3).
 
 The templates are the table ``data/cmb_spectra_planck2018.npz`` made by
 ``scripts/make_cmb_spectra.py`` with camb at the Planck 2018 best fit, τ = 0.054: lensed
 scalar C_ℓ and r = 1 tensor C_ℓ, ℓ = 0..4000, µK_CMB². Arrays are indexed by the true ℓ
-(gotcha 18: C[ℓ] is C_ℓ, with no ℓ-grid offset).
+(C[ℓ] is C_ℓ, without the ≈1 offset in ℓ of the reference's template interpolation).
 """
 from __future__ import annotations
 
@@ -60,7 +60,8 @@ def cmb_cls(r: float = 0.0, A_lens: float = 1.0, lmax: int | None = None) -> np.
 
     BB = A_lens · lensed_BB + r · tensor_BB: A_lens scales the lensing B modes only (the
     scalar BB is pure lensing). TT, EE, TE = lensed scalar + r · tensor, A_lens not applied
-    (unlike the reference's map generation, gotcha 17; A_lens = 1 makes no difference).
+    (unlike the current reference code's map generation, which applies A_lens to all
+    spectra; A_lens = 1 makes no difference).
     ``lmax`` defaults to the table's 4000.
     """
     s = cmb_spectra()

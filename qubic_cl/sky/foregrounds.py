@@ -26,7 +26,7 @@ __all__ = ["power_law_cls", "dust_template", "sync_template", "beta_map", "read_
            "dust_maps", "sync_maps", "REFERENCE_FOREGROUND_FACTOR"]
 
 ELL0 = 80
-#: the reference divides every PySM foreground map by 1.5 ("BICEP correction", gotcha 16)
+#: the reference divides every PySM foreground map by 1.5 (its "BICEP correction")
 REFERENCE_FOREGROUND_FACTOR = 1 / 1.5
 
 
@@ -90,10 +90,11 @@ def read_template(path, nside: int | None = None) -> np.ndarray:
     """(3, npix) float64 I, Q, U template read from a HEALPix FITS file (fields 0, 1, 2).
 
     The file must hold µK_CMB at the component's reference frequency (not checked); NESTED
-    files are converted to RING by healpy; a missing COORDSYS is taken as galactic. Errors: FileNotFoundError if absent; ValueError if it has
-    fewer than three fields, non-galactic COORDSYS, UNSEEN or non-finite pixels, or an
-    nside different from ``nside`` (no silent regrading: degrade or upgrade it yourself
-    with ``healpy.ud_grade``, which changes the small-scale power).
+    files are converted to RING by healpy; a missing COORDSYS is taken as galactic. Errors:
+    FileNotFoundError if absent; ValueError if it has fewer than three fields, non-galactic
+    COORDSYS, UNSEEN or non-finite pixels, or an nside different from ``nside`` (no silent
+    regrading: degrade or upgrade it yourself with ``healpy.ud_grade``, which changes the
+    small-scale power).
     """
     path = Path(path)
     if not path.is_file():
@@ -136,7 +137,7 @@ def dust_maps(nus, template, beta_d=BETA_D, T_d=T_D, nu0=NU0_DUST,
     ``template`` (3, npix) at ``nu0`` [µK_CMB] times the MBB ``dust_sed(nus, beta_d, T_d,
     nu0)``; ``beta_d`` and ``T_d`` [K] scalars or (npix,) maps (e.g. ``beta_map``), the
     same SED for I, Q and U. ``reference_dust_factor=True`` divides by 1.5 as the reference
-    does (gotcha 16); off by default.
+    does with every PySM foreground map (its "BICEP correction"); off by default.
     """
     nus = np.atleast_1d(np.asarray(nus, float))
     return _factor(reference_dust_factor) * _scale(dust_sed(nus, beta_d, T_d, nu0), template)

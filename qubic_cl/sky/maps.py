@@ -1,5 +1,6 @@
 """Sub-frequency input maps, "true" reconstructed-band maps and the bandpass-mismatch
-correction (spec 4.4, 4.5; decisions 6, 7; gotcha 11).
+correction (spec 4.4, 4.5). The correction is subtracted with the reference code's sign
+(the paper's formula has the opposite sign, which would double the mismatch).
 
 ``subbands`` is one ``SubBands`` or a sequence of them (dual band: 150 then 220, spec
 4.2); their sub-frequencies are concatenated, and the reconstructed sub-bands numbered
@@ -42,8 +43,9 @@ def subfrequency_maps(subbands, cmb, dust=None, sync=None, fwhm=None) -> np.ndar
     ``sync`` (nsub, 3, npix) foregrounds already at the ν_j (``dust_maps(nu, ...)``), or
     None. ``fwhm`` [rad], None or scalar or (nsub,): Gaussian smoothing of each m_j (spec
     4.4 convolution_in; ``fwhm=peak_fwhm(nu)`` smooths at the synthesized-beam peak
-    width), ``healpy.smoothing(pol=True, iter=3, lmax=3 nside − 1)``: HEAD's lmax, the
-    map's full band limit (PAPER-ERA's 2 nside would also cut the power above 2 nside).
+    width), ``healpy.smoothing(pol=True, iter=3, lmax=3 nside − 1)``: the current reference
+    code's lmax, the map's full band limit (the 2 nside of the paper-era reference code
+    would also cut the power above 2 nside).
     A zero FWHM leaves the map unsmoothed.
     """
     nu, _, _ = _nu_group(subbands)
@@ -66,7 +68,7 @@ def subfrequency_maps(subbands, cmb, dust=None, sync=None, fwhm=None) -> np.ndar
 
 def band_maps(submaps, subbands) -> np.ndarray:
     """(nrec, 3, npix) "true" reconstructed-band maps: the plain (unweighted) mean of the
-    fsub sub-maps of each group (decision 6, spec 4.5).
+    fsub sub-maps of each group (spec 4.5).
 
     Equal to the mean of the bandpass-corrected sub-maps CMB + ⟨fg⟩_i, since the
     corrections of a group sum to zero; for smoothed sub-maps it is the reference's
@@ -79,7 +81,8 @@ def band_maps(submaps, subbands) -> np.ndarray:
 def bandpass_correction_maps(fg_submaps, subbands) -> np.ndarray:
     """(nsub, 3, npix) fg_j − ⟨fg⟩_i(j) [µK_CMB], ⟨·⟩ the plain mean over the group of j.
 
-    Sign (decision 6, gotcha 11): the TOD are corrected by *subtracting*
+    Sign (the reference code's; the paper's formula has it reversed, which would double
+    the mismatch): the TOD are corrected by *subtracting*
     Σ_j Δν_j 𝓗_j C_j (fg_j − ⟨fg⟩_i), i.e. H applied to these maps; equivalently the
     corrected sub-maps are m_j − (fg_j − ⟨fg⟩_i) = CMB + ⟨fg⟩_i. ``fg_submaps``
     (nsub, 3, npix) is the foreground model at the ν_j (unsmoothed: C_j acts in H)."""

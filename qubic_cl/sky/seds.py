@@ -30,11 +30,13 @@ def _outer(nu, *params):
 
 
 def dust_sed(nu, beta_d=BETA_D, T_d=T_D, nu0=NU0_DUST):
-    """Modified black body f_d(ν) in K_CMB, f_d(ν₀) = 1 (spec 8.3, gotcha 13).
+    """Modified black body f_d(ν) in K_CMB, f_d(ν₀) = 1 (spec 8.3).
 
     f_d(ν) = (e^{x₀} − 1)/(e^{x} − 1) · (ν/ν₀)^{1+β_d} · K_RJ2K_CMB(ν)/K_RJ2K_CMB(ν₀),
     x = hν/(k T_d): the ratio of the intensities (ν/ν₀)^{β_d} B_ν(T_d)/B_ν₀(T_d) expressed
-    in K_CMB. ``nu``, ``nu0`` [Hz]; ``beta_d`` and ``T_d`` [K] scalars or maps.
+    in K_CMB (the reference code's fgbuster form; the paper's printed formula has the
+    exponential ratio inverted). ``nu``, ``nu0`` [Hz]; ``beta_d`` and ``T_d`` [K] scalars
+    or maps.
     """
     nu, beta_d, T_d = _outer(nu, beta_d, T_d)
     x = h * nu / (k_B * T_d)

@@ -6,9 +6,12 @@ import pytest
 from scipy.optimize import brentq
 from scipy.special import eval_legendre
 
-from qubic_cl.analysis.correlations import (angular_correlation, band_correlation_matrix,
-                                            first_zero_crossing, plot_angular_correlation,
-                                            plot_band_correlation_matrix)
+from qubic_cl.analysis.correlations import (
+    angular_correlation,
+    band_correlation_matrix,
+    band_labels,
+    first_zero_crossing,
+)
 
 NSIDE = 64
 NPIX = hp.nside2npix(NSIDE)
@@ -76,8 +79,8 @@ def test_smoothed_noise_has_gaussian_correlation(disc):
     rng = np.random.default_rng(12)
     maps = np.array([hp.smoothing(rng.standard_normal(NPIX), fwhm=np.radians(fwhm),
                                   iter=0) for _ in range(4)])
-    theta, C, err = angular_correlation(maps, disc, nbins=10, theta_max_deg=10,
-                                        realization_axis=0)
+    theta, C, _ = angular_correlation(maps, disc, nbins=10, theta_max_deg=10,
+                                      realization_axis=0)
     assert np.isfinite(C).all()
     t, c = theta, C
     assert np.all(np.diff(c[t < 7]) < 0)  # decreasing
@@ -94,12 +97,12 @@ def test_first_zero_of_a_single_multipole_field(disc):
     root of P_L(cos θ)."""
     L = 20
     lmax = 3 * NSIDE - 1
-    rng = np.random.default_rng(13)
+    np.random.seed(13)  # hp.synfast draws from NumPy's global generator
     cl = np.zeros(lmax + 1)
     cl[L] = 1.0
     maps = np.array([hp.synfast(cl, NSIDE, lmax=lmax, pixwin=False) for _ in range(6)])
-    theta, C, err = angular_correlation(maps, disc, nbins=45, theta_max_deg=15,
-                                        realization_axis=0)
+    theta, C, _ = angular_correlation(maps, disc, nbins=45, theta_max_deg=15,
+                                      realization_axis=0)
     z = first_zero_crossing(theta, C)
     z_true = np.degrees(brentq(lambda t: eval_legendre(L, np.cos(t)), 1e-3,
                                2.4 / (L + 0.5) * 1.2))
@@ -180,16 +183,9 @@ def test_bad_input_raises_naming_the_parameter(disc):
         band_correlation_matrix(maps, disc, noise_rms=np.ones(7))
 
 
-def test_figures(tmp_path, disc):
-    rng = np.random.default_rng(16)
-    maps = rng.standard_normal((2, 3, NPIX))
-    theta, C, err = angular_correlation(maps, disc, nbins=8, theta_max_deg=8)
-    p = plot_angular_correlation(tmp_path / "c.png", theta, C.reshape(6, -1),
-                                 [f"{s} {i}" for i in range(2) for s in "IQU"],
-                                 err=err.reshape(6, -1))
-    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    R, labels, _ = band_correlation_matrix(maps[None].repeat(3, 0) +
-                                           rng.standard_normal((3, 2, 3, NPIX)), disc)
-    p = plot_band_correlation_matrix(tmp_path / "R.png", R, labels)
-    assert p.read_bytes()[:4] == b"\x89PNG"
-    assert not list(tmp_path.glob(".*.part"))
+def test_band_labels():
+    assert band_labels(2) == ["I band 0", "I band 1", "Q band 0", "Q band 1", "U band 0",
+                              "U band 1"]
+    assert band_labels(1, [220e9]) == ["I 220.0 GHz", "Q 220.0 GHz", "U 220.0 GHz"]
+    with pytest.raises(ValueError, match="nus"):
+        band_labels(2, [150.0])

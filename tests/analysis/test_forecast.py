@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from qubic_cl.analysis.forecast import (CASES, case_config, parameter_config, run_forecast,
-                                        small_config)
+from qubic_cl.analysis.cases import CASES, case_config, parameter_config, small_config
+from qubic_cl.analysis.forecast import run_forecast
 from qubic_cl.cli import main
 from qubic_cl.config import ConfigError, SimulationConfig
 
@@ -40,7 +40,8 @@ def test_chain_writes_every_output(forecast):
         for name in ("spectra.npz", "fit.json", "chain.npz", "triangle.png", "spectra.png"):
             assert (out / f"case{c}" / name).is_file()
     report = (out / "report.md").read_text()
-    rows = [ln.split(" | ")[0] for ln in report.splitlines() if ln.startswith("| ") and "---" not in ln]
+    rows = [ln.split(" | ")[0] for ln in report.splitlines()
+            if ln.startswith("| ") and "---" not in ln]
     assert rows[1:] == ["| 1", "| 4"]
     summary = json.loads((out / "forecast.json").read_text())
     assert set(summary["cases"]) == {"1", "4"} and summary["ordering"] is None

@@ -2,13 +2,21 @@
 import numpy as np
 import pytest
 
+from qubic_cl.analysis import covmat as _cov
 from qubic_cl.analysis import likelihood as _lik
-from qubic_cl.analysis.likelihood import (PAPER_FSKY, GaussianLikelihood, Parameter,
-                                          ParameterSet, cholesky, covariance, data_vector,
-                                          fisher, noise_covariance, sample,
-                                          sample_variance_covariance, upper_triangle)
-from qubic_cl.analysis.model import (PARAM_NAMES, SkyModel, reference_ell_eff,
-                                     tophat_windows)
+from qubic_cl.analysis.covmat import (
+    PAPER_FSKY,
+    cholesky,
+    covariance,
+    data_vector,
+    noise_covariance,
+    sample_variance_covariance,
+)
+from qubic_cl.analysis.fisher_matrix import fisher
+from qubic_cl.analysis.likelihood import GaussianLikelihood, sample
+from qubic_cl.analysis.model import PARAM_NAMES, SkyModel, reference_ell_eff, tophat_windows
+from qubic_cl.analysis.priors import Parameter, ParameterSet
+from qubic_cl.analysis.spectra import upper_triangle
 from qubic_cl.sky.cmb import cmb_spectra
 from qubic_cl.sky.seds import dust_sed, sync_sed
 
@@ -374,7 +382,7 @@ MISMATCHED_BINNING = {
 def test_mismatched_binning(case, model, cov, monkeypatch):
     call, match = MISMATCHED_BINNING[case]
     # nothing long starts: no MC covariance, no sampler
-    monkeypatch.setattr(_lik, "noise_covariance",
+    monkeypatch.setattr(_cov, "noise_covariance",
                         lambda *a, **k: pytest.fail("noise covariance computed"))
     monkeypatch.setattr(_lik.emcee, "EnsembleSampler",
                         lambda *a, **k: pytest.fail("sampler started"))

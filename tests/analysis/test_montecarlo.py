@@ -1,8 +1,12 @@
 """Noise Monte-Carlo: keyed seeds, resumability, no recomputation."""
 import numpy as np
 
-from qubic_cl.analysis.montecarlo import (load_realizations, noise_config,
-                                          realization_seeds, run_noise_realizations)
+from qubic_cl.analysis.montecarlo import (
+    load_realizations,
+    noise_config,
+    realization_seeds,
+    run_noise_realizations,
+)
 from qubic_cl.config import SimulationConfig
 
 

@@ -9,8 +9,14 @@ import numpy as np
 import pymaster as nmt
 import pytest
 
-from qubic_cl.analysis import (Binning, CrossSpectra, effective_fsky, make_mask,
-                               spectrum_pairs)
+from qubic_cl.analysis import (
+    Binning,
+    CrossSpectra,
+    effective_fsky,
+    make_mask,
+    spectrum_pairs,
+    upper_triangle,
+)
 from qubic_cl.sky import cmb_cls
 
 NSIDE = 64
@@ -132,7 +138,7 @@ def test_compute_all_symmetry_and_unseen(mask, binning, cls):
     np.testing.assert_allclose(out["EB"][1, 0], out["BE"][0, 1])
     np.testing.assert_allclose(out["BB"], cs.compute(maps), rtol=1e-10, atol=1e-12)
     assert out["BB"].shape == (2, 2, binning.nbins)
-    flat = cs.flatten(out["BB"])
+    flat = upper_triangle(out["BB"])
     np.testing.assert_array_equal(flat[1], out["BB"][0, 1])
     assert flat.shape == (3, binning.nbins)
     # E and B powers in the right slots: EE of a CMB sky ≫ BB

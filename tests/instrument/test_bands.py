@@ -13,11 +13,13 @@ def test_compute_freq_edges():
 
 def test_trapezoid_nsub12():
     s = sub_bands(150, 6, rule="trapezoid")
-    assert np.allclose(s.nu / 1e9, [131.25, 138.0156, 145.1300, 152.6111, 160.4778, 168.75], atol=1e-4)
+    assert np.allclose(s.nu / 1e9, [131.25, 138.0156, 145.1300, 152.6111, 160.4778, 168.75],
+                       atol=1e-4)
     assert np.allclose(s.dnu / 1e9, [3.3828, 6.9400, 7.2977, 7.6739, 8.0695, 4.1361], atol=1e-4)
     assert np.isclose(s.dnu.sum(), 37.5e9)
     s = sub_bands(220, 6)
-    assert np.allclose(s.nu / 1e9, [192.5, 202.4229, 212.8573, 223.8295, 235.3674, 247.5], atol=1e-4)
+    assert np.allclose(s.nu / 1e9, [192.5, 202.4229, 212.8573, 223.8295, 235.3674, 247.5],
+                       atol=1e-4)
     assert np.allclose(s.dnu / 1e9, [4.9614, 10.1786, 10.7033, 11.2551, 11.8352, 6.0663], atol=1e-4)
 
 
@@ -34,7 +36,8 @@ def test_trapezoid_nsub16():
 
 def test_midpoint():
     s = sub_bands(150, 6, rule="midpoint")
-    assert np.allclose(s.nu / 1e9, [134.0571, 139.7915, 145.7711, 152.0065, 158.5086, 165.2889], atol=1e-4)
+    assert np.allclose(s.nu / 1e9, [134.0571, 139.7915, 145.7711, 152.0065, 158.5086, 165.2889],
+                       atol=1e-4)
     assert np.allclose(s.dnu / 1e9, [5.6143, 5.8544, 6.1048, 6.3660, 6.6383, 6.9222], atol=1e-4)
     s = sub_bands(220, 4, rule="midpoint")
     assert np.allclose(s.nu / 1e9, [198.7413, 211.6285, 225.3514, 239.9642], atol=1e-4)

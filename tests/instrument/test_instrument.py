@@ -25,12 +25,15 @@ def test_peak_width_and_solid_angle():
 def test_peaks_detector0_spec_vectors():
     p = QubicInstrument(150).peaks(150e9, 256)
     d = p.of(0)
-    assert np.allclose(np.degrees(p.theta[d][:5]), [2.1243, 6.5087, 7.2748, 9.5408, 9.5472], atol=1e-4)
-    assert np.allclose(np.degrees(p.phi[d][:5]), [12.289, -124.822, 120.741, -34.154, 177.274], atol=1e-3)
+    assert np.allclose(np.degrees(p.theta[d][:5]), [2.1243, 6.5087, 7.2748, 9.5408, 9.5472],
+                       atol=1e-4)
+    assert np.allclose(np.degrees(p.phi[d][:5]), [12.289, -124.822, 120.741, -34.154, 177.274],
+                       atol=1e-3)
     assert np.allclose(p.val[d][:5], [1237.258, 664.930, 559.167, 299.258, 298.656], atol=1e-3)
     p = QubicInstrument(220).peaks(220e9, 256)
     d = p.of(0)
-    assert np.allclose(np.degrees(p.theta[d][:5]), [1.6681, 4.2057, 4.9849, 6.3105, 6.5703], atol=1e-4)
+    assert np.allclose(np.degrees(p.theta[d][:5]), [1.6681, 4.2057, 4.9849, 6.3105, 6.5703],
+                       atol=1e-4)
     assert np.allclose(p.val[d][:5], [594.115, 475.362, 427.070, 341.363, 324.690], atol=1e-3)
 
 

@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 
 from qubic_cl.instrument.instrument import QubicInstrument
-from qubic_cl.instrument.nep import (DETECTOR_NEP, atmosphere_emissivity, photon_nep,
-                                     photon_noise)
+from qubic_cl.instrument.nep import DETECTOR_NEP, atmosphere_emissivity, photon_nep, photon_noise
 
 
 @pytest.fixture(scope="module")
@@ -13,16 +12,17 @@ def instruments():
 
 
 @pytest.mark.parametrize("band, model, eps, mean, lo, hi", [
-    # HEAD, physically intended emissivity (decision 4): the acceptance row
+    # current reference code, physically intended emissivity per band: the acceptance row
     (150, "head", None, 3.0064e-17, 1.930e-17, 4.465e-17),
     (220, "head", None, 1.1737e-16, 7.493e-17, 1.7215e-16),
-    # HEAD as run by the HEAD FMM (ε = 0.138 for both bands, gotcha 10.7)
+    # current reference code as its FMM runs it (scene at 220 GHz: ε = 0.138 in both bands)
     (150, "head", 0.138, 4.2961e-17, 2.676e-17, 6.463e-17),
-    # PAPER-ERA formula
+    # formula of the paper-era reference code
     (150, "paper", 0.081, 3.1255e-17, 2.095e-17, 4.550e-17),
     (220, "paper", 0.081, 8.2267e-17, 5.228e-17, 1.2088e-16),
     (220, "paper", None, 1.1675e-16, 7.400e-17, 1.7175e-16),
-    # PAPER-ERA noise TOD: scene at filter_nu = 150 / 220 Hz, extrapolated ε
+    # noise TOD of the paper-era reference code: scene at filter_nu = 150 / 220 Hz,
+    # extrapolated ε
     (150, "paper", atmosphere_emissivity(150), 1.6737e-17, 1.363e-17, 2.150e-17),
     (220, "paper", atmosphere_emissivity(220), 2.9719e-17, 1.955e-17, 4.302e-17),
 ])

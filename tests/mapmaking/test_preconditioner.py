@@ -8,10 +8,12 @@ from scipy.sparse.linalg import LinearOperator, cg
 
 from qubic_cl.instrument.bands import sub_bands
 from qubic_cl.instrument.instrument import QubicInstrument
-from qubic_cl.mapmaking import (BLOCK_ENTRIES, BlockPreconditioner, block_diagonal,
-                                invert_blocks)
-from qubic_cl.operators.acquisition import (Acquisition, dual_band_operator,
-                                            polychromatic_acquisition)
+from qubic_cl.mapmaking import BLOCK_ENTRIES, BlockPreconditioner, block_diagonal, invert_blocks
+from qubic_cl.operators.acquisition import (
+    Acquisition,
+    dual_band_operator,
+    polychromatic_acquisition,
+)
 from qubic_cl.operators.reference import reference_matrix
 from qubic_cl.pointing import Pointing
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from qubic_cl.config import SimulationConfig
+from qubic_cl.end_to_end import simulate_and_reconstruct
 from qubic_cl.mapmaking.pipeline import reconstruct
 from qubic_cl.simulation import run_simulation
 from qubic_cl.sky import dust_template
@@ -31,14 +32,6 @@ def config(bands=(150, 220), nrec=1, nsub=4, noise=False, nside=32, ndet=100, ns
     return cfg
 
 
-def simulate_and_reconstruct(cfg, **kw):
-    sim = run_simulation(cfg, progress=False, log=lambda *a: None)
-    tods = {b: (r.tod, r.sigma) for b, r in sim.bands.items()}
-    true = {b: r.true_maps for b, r in sim.bands.items()}
-    rec = reconstruct(cfg, sim.pointing, tods, true, progress=False, log=lambda *a: None, **kw)
-    return sim, rec
-
-
 def relative_residual(rec):
     sp = rec.seenpix
     res = rec.residuals[..., sp]
@@ -61,7 +54,7 @@ def test_noiseless_exact(bands, nrec):
 
 
 def test_fixed_outside_estimator_exact():
-    cfg = config((150,), 1, external="fixed-outside")
+    cfg = config((150,), 1, estimator="fixed-outside")
     _, rec = simulate_and_reconstruct(cfg)
     assert rec.estimator == "fixed-outside"
     assert np.array_equal(rec.unknown, rec.seenpix)
@@ -143,7 +136,7 @@ def test_convolution_in_operator_system_is_symmetric_positive(monkeypatch):
 
 
 def test_convolution_in_operator_noiseless_accuracy():
-    """Regression (decision 7): convolution inside the operator, noiseless, generic
+    """Regression: convolution inside the operator, noiseless, generic
     estimator. (1) Data made by the reconstruction's own model from the full-sky truth
     are solved exactly: the healpy kernels are global, so the unknowns must cover the sky
     they see (with the reached pixels only, the truth was not a solution and Q/U were off

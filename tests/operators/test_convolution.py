@@ -8,8 +8,12 @@ from qubic_cl.instrument import beams
 from qubic_cl.instrument.bands import sub_bands
 from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.operators.acquisition import polychromatic_acquisition
-from qubic_cl.operators.convolution import (ConvolvedMaps, GaussianConvolution, kernel_fwhm,
-                                            reconstructed_fwhm)
+from qubic_cl.operators.convolution import (
+    ConvolvedMaps,
+    GaussianConvolution,
+    kernel_fwhm,
+    reconstructed_fwhm,
+)
 from qubic_cl.pointing import Pointing
 
 NSIDE = 16
@@ -195,7 +199,7 @@ def test_kernel_fwhm_validation():
         reconstructed_fwhm([0.1, -0.2], [0, 0])
 
 
-# --- pass-through form I + A (B − 1) P M (decision 7 in the map-making) ------------------
+# --- pass-through form I + A (B − 1) P M (convolution inside the map-making operator) ----
 @pytest.mark.parametrize("iter", [0, 3])
 def test_passthrough_exact_adjoint_and_limits(iter, rng):
     """S' = S + (I − A P M): exact transpose, identity at fwhm 0."""
@@ -225,7 +229,10 @@ def test_passthrough_is_local_and_composes_like_healpy_smoothing():
     _, m = band_limited(nside, lmax, lmax, seed=1)
     smin = hp.smoothing(m, fwhm=fmin, pol=True, iter=3, lmax=lmax)
     want = hp.smoothing(m, fwhm=np.hypot(k, fmin), pol=True, iter=3, lmax=lmax)
-    rms = lambda a: np.sqrt((a ** 2).mean(-1))
+
+    def rms(a):
+        return np.sqrt((a ** 2).mean(-1))
+
     err_plain = rms(plain(smin) - want) / rms(want)
     err_pt = rms(pt(smin) - want) / rms(want)
     assert np.all(err_plain > 5e-3), err_plain

@@ -2,8 +2,17 @@ import healpy as hp
 import numpy as np
 import pytest
 
-from qubic_cl.sky import (beta_map, dust_maps, dust_sed, dust_template, power_law_cls,
-                          read_template, sync_maps, sync_sed, sync_template)
+from qubic_cl.sky import (
+    beta_map,
+    dust_maps,
+    dust_sed,
+    dust_template,
+    power_law_cls,
+    read_template,
+    sync_maps,
+    sync_sed,
+    sync_template,
+)
 
 NSIDE = 64
 NPIX = 12 * NSIDE ** 2

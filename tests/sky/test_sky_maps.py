@@ -3,8 +3,14 @@ import numpy as np
 import pytest
 
 from qubic_cl.instrument.bands import sub_bands
-from qubic_cl.sky import (band_maps, bandpass_correction_maps, cmb_map, dust_maps,
-                          dust_template, subfrequency_maps)
+from qubic_cl.sky import (
+    band_maps,
+    bandpass_correction_maps,
+    cmb_map,
+    dust_maps,
+    dust_template,
+    subfrequency_maps,
+)
 
 NSIDE = 32
 NPIX = 12 * NSIDE ** 2
@@ -79,7 +85,7 @@ def test_bandpass_correction(sky):
     # fg_j − ⟨fg⟩_i sums to zero over each group ...
     np.testing.assert_allclose(corr.reshape(4, 3, 3, NPIX).sum(axis=1), 0,
                                atol=1e-12 * np.abs(dust).max())
-    # ... with the sign of decision 6: m_j − corr_j = CMB + ⟨fg⟩_i
+    # ... with the reference code's sign (the paper's is reversed): m_j − corr_j = CMB + ⟨fg⟩_i
     m = subfrequency_maps(sb, cmb, dust=dust)
     b = band_maps(m, sb)
     group = np.concatenate([s.group + 2 * k for k, s in enumerate(sb)])

@@ -2,8 +2,16 @@ import numpy as np
 import pytest
 from scipy.constants import c, h, k
 
-from qubic_cl.sky import (cmb_to_mjysr, cmb_to_rj, dust_sed, mjysr_to_cmb, mjysr_to_rj,
-                          rj_to_cmb, rj_to_mjysr, sync_sed)
+from qubic_cl.sky import (
+    cmb_to_mjysr,
+    cmb_to_rj,
+    dust_sed,
+    mjysr_to_cmb,
+    mjysr_to_rj,
+    rj_to_cmb,
+    rj_to_mjysr,
+    sync_sed,
+)
 
 T0 = 2.7255
 NUS = np.array([30e9, 150e9, 220e9, 353e9, 857e9])
@@ -54,8 +62,8 @@ def test_dust_sed_is_the_modified_black_body():
     np.testing.assert_allclose(dust_sed(SED_NUS, 1.6, 19.6), mbb_kcmb(SED_NUS, 1.6, 19.6),
                                rtol=1e-7)
     assert dust_sed(353e9) == 1.0
-    # the ratio between two frequencies (the paper's inverted exponential ratio, gotcha 13,
-    # would give 7.53)
+    # the ratio between two frequencies (the paper's printed formula, with the exponential
+    # ratio inverted, would give 7.53)
     ratio = dust_sed(220e9) / dust_sed(150e9)
     assert ratio == pytest.approx(mbb_kcmb(220e9, 1.54, 20.0) / mbb_kcmb(150e9, 1.54, 20.0),
                                   rel=1e-7)

@@ -1,0 +1,71 @@
+"""The forecast report: ``report.md`` (the table of σ(r) per case, the configuration and
+the ordering of the cases against the paper's) and ``forecast.json`` (every case's fit
+summary), from the ``case<N>/fit.json`` files of a forecast folder."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .cases import CASES, PAPER_ORDER
+
+__all__ = ["write_report"]
+
+
+def _ordering(sig: dict) -> tuple:
+    return tuple(sorted(sig, key=sig.get))
+
+
+def write_report(cfg, out) -> Path:
+    """``report.md`` and ``forecast.json`` from every ``case<N>/fit.json`` in ``out``."""
+    from ..io import save_text
+    out = Path(out)
+    fits = {}
+    for c in CASES:
+        f = out / f"case{c}" / "fit.json"
+        if f.is_file():
+            fits[c] = json.loads(f.read_text())
+    a, m = cfg.analysis, cfg.mapmaking
+    lines = [
+        "# qubic_cl forecast: σ(r) for the seed paper's four cases", "",
+        f"Configuration: bands {cfg.bands.bands} GHz, nside {cfg.nside}, "
+        f"{cfg.instrument.ndet} detectors per focal plane, {cfg.pointing.strategy} pointing "
+        f"({cfg.pointing.npointings} pointings), nsub {cfg.bands.nsub} ({cfg.bands.rule}), "
+        f"noise scaled to {cfg.noise.effective_duration} years, {m.estimator} estimator "
+        f"(external data outside the patch), convolution {m.convolution}, "
+        f"{cfg.precision}.", "",
+        f"Spectra: NaMaster BB, C1 apodisation {a.aposize}°, B purification, Δℓ = {a.nlb}, "
+        f"ℓ_eff ≥ {a.lmin}, ℓ < {a.lmax or 2 * cfg.nside}. Likelihood: {a.nreal} noise "
+        f"realisations, covariance '{a.covariance}'"
+        + (f" (noise part '{a.noise_covariance}')" if a.covariance == "mc" else "")
+        + f", sample variance {'on' if a.sample_variance else 'off'}; emcee "
+        f"{a.nwalkers} walkers × {a.nsteps} steps (discard {a.discard}).", "",
+        "| case | sky and data | free | maps | spectra × bins | f_sky | σ(r) MCMC | "
+        "σ(r) Fisher | ⟨r⟩ | r 95% | acceptance | steps/τ | paper σ(r) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c, f in fits.items():
+        p = f["posterior"]["r"]
+        lines.append(
+            f"| {c} | {f['title']} | {', '.join(f['free'])} | {len(f['maps'])} | "
+            f"{f['nspec']} × {f['nbins']} | {f['fsky']:.4f} | {f['sigma_r']:.4f} | "
+            f"{f['sigma_r_fisher']:.4f} | {p['mean']:+.4f} | {p['upper95']:.4f} | "
+            f"{f['acceptance_fraction']:.2f} | {f['kept_steps_over_tau']:.0f} | "
+            f"{f['paper_sigma_r']} |")
+    lines.append("")
+    ordering = None
+    if len(fits) == len(CASES):
+        ordering = _ordering({c: f["sigma_r"] for c, f in fits.items()})
+        same = ordering == PAPER_ORDER
+        lines += [f"Ordering of σ(r) (smallest first): "
+                  f"{' < '.join(f'case {c}' for c in ordering)}; the paper's: "
+                  f"{' < '.join(f'case {c}' for c in PAPER_ORDER)} — "
+                  f"{'reproduced' if same else 'NOT reproduced'}.", ""]
+    lines += ["Per case: `case<N>/fit.json` (posterior summary, Fisher σ, diagnostics), "
+              "`chain.npz`, `triangle.png` (posterior with Fisher ellipses), `spectra.png` "
+              "(debiased data, 1σ errors and the fiducial model), `spectra.npz` (spectra of "
+              "every realisation).", ""]
+    save_text(out / "forecast.json", json.dumps(
+        {"cases": {str(c): f for c, f in fits.items()},
+         "ordering": list(ordering) if ordering else None,
+         "paper_ordering": list(PAPER_ORDER)}, indent=1))
+    return save_text(out / "report.md", "\n".join(lines))

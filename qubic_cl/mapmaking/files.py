@@ -1,0 +1,139 @@
+"""The files of a reconstruction folder: what :func:`write_reconstruction` writes and
+:func:`load_reconstruction` reads back.
+
+Files in the output folder (all written atomically):
+
+* ``maps.fits``: nmaps × (I, Q, U) columns ``I_<ν>GHz`` … [µK_CMB], 0 outside the
+  unknown pixels; ``residuals.fits`` likewise (maps − true maps) when the sky is known;
+* ``coverage.fits`` (normalised), ``seenpix.fits`` (1 in the patch), ``unknown.fits``;
+* ``convergence.json``: the PCG history [{iteration, residual, time}];
+* ``metadata.json``: reference frequencies [GHz] and resolutions [deg] of the maps, their
+  bands, the estimator, convergence, timings, residual RMS on the patch, the full
+  configuration and the versions of qubic_cl and its main dependencies;
+* ``maps.png`` (input / output / residual gnomonic views of I, Q, U), ``convergence.png``,
+  ``residual_profile.png`` (residual RMS vs distance from the patch centre).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import healpy as hp
+import numpy as np
+
+from .. import io
+from ..scanning import patch_summary
+from .profiles import radial_profile
+
+__all__ = ["reconstruction_files", "write_reconstruction", "load_reconstruction",
+           "ReconstructionData", "versions"]
+
+
+def reconstruction_files(out) -> list:
+    """Every file :func:`write_reconstruction` may write into ``out``."""
+    out = Path(out)
+    return [out / n for n in ("maps.fits", "residuals.fits", "coverage.fits", "seenpix.fits",
+                              "unknown.fits", "convergence.json", "metadata.json", "maps.png",
+                              "convergence.png", "residual_profile.png")]
+
+
+def versions() -> dict:
+    """Versions of qubic_cl and its main dependencies, and the OpenCL device used."""
+    import h5py
+    import pyopencl
+    import scipy
+
+    from .. import __version__
+    from ..device import get_device
+    return dict(qubic_cl=__version__, numpy=np.__version__, scipy=scipy.__version__,
+                healpy=hp.__version__, pyopencl=pyopencl.VERSION_TEXT, h5py=h5py.__version__,
+                device=get_device().name)
+
+
+def write_reconstruction(rec, cfg, out, figures: bool = True) -> list:
+    """Write a Reconstruction (and its figures) into the folder ``out``; returns the
+    paths written."""
+    from .. import plots
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    nmaps = rec.maps.shape[0]
+    written = [io.save_map(out / "maps.fits", rec.maps.reshape(3 * nmaps, -1),
+                           column_names=io.map_columns(rec.nus), column_units="uK_CMB")]
+    if rec.residuals is not None:
+        written.append(io.save_map(out / "residuals.fits", rec.residuals.reshape(3 * nmaps, -1),
+                                   column_names=io.map_columns(rec.nus), column_units="uK_CMB"))
+    written += [io.save_map(out / "coverage.fits", rec.coverage),
+                io.save_map(out / "seenpix.fits", rec.seenpix.astype(np.float32)),
+                io.save_map(out / "unknown.fits", rec.unknown.astype(np.float32))]
+
+    def write_json(name, obj):
+        return io.save_text(out / name, json.dumps(obj, indent=2))
+
+    written.append(write_json("convergence.json", rec.history))
+    patch = patch_summary(rec.coverage, cfg.mapmaking.coverage_cut)
+    meta = dict(nus_GHz=(rec.nus / 1e9).tolist(), fwhm_deg=np.degrees(rec.fwhm).tolist(),
+                bands=rec.bands.tolist(), estimator=rec.estimator,
+                convolution=cfg.mapmaking.convolution, converged=rec.converged,
+                niter=rec.niter, timings=rec.timings,
+                residual_rms_patch=None if rec.residuals is None else rec.residual_rms().tolist(),
+                patch=dict(center_galactic=list(patch["center_galactic"]),
+                           radius_deg=patch["radius"], fsky=patch["fsky"]),
+                outside_unknowns="0", config=cfg.to_dict(), versions=versions())
+    written.append(write_json("metadata.json", meta))
+    if figures:
+        center = patch["center_galactic"]
+        if rec.true_maps is not None:
+            written.append(plots.plot_maps(out / "maps.png", rec.true_maps, rec.maps, center,
+                                           nus=rec.nus, mask=rec.seenpix))
+        written.append(plots.plot_convergence(out / "convergence.png", rec.history,
+                                              tol=cfg.mapmaking.tol))
+        if rec.residuals is not None:
+            prof = radial_profile(rec.residuals, center, mask=rec.unknown, nbins=20,
+                                  rmax=40.0)
+            written.append(plots.plot_radial_profile(out / "residual_profile.png",
+                                                     {rec.estimator: prof}))
+    return written
+
+
+@dataclass
+class ReconstructionData:
+    """A reconstruction folder read back.
+
+    maps : (nmaps, 3, npix) [µK_CMB]; residuals : same shape, or None; seenpix,
+    unknown : (npix,) bool; coverage : (npix,); metadata : the ``metadata.json``
+    dictionary (nus_GHz, fwhm_deg, bands, estimator, config, ...).
+    """
+
+    maps: np.ndarray
+    residuals: np.ndarray | None
+    seenpix: np.ndarray
+    unknown: np.ndarray | None
+    coverage: np.ndarray | None
+    metadata: dict
+
+
+def _read_maps(path: Path) -> np.ndarray:
+    m = np.array(hp.read_map(path, field=None, dtype=np.float64))
+    return m.reshape(-1, 3, m.shape[-1])
+
+
+def load_reconstruction(folder) -> ReconstructionData:
+    """Read a folder written by :func:`write_reconstruction` (maps, masks, metadata;
+    residuals when present)."""
+    folder = Path(folder)
+    for name in ("maps.fits", "seenpix.fits", "metadata.json"):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"{folder / name} not found (run qubic-cl reconstruct "
+                                    "first)")
+    meta = json.loads((folder / "metadata.json").read_text())
+    seen = hp.read_map(folder / "seenpix.fits") > 0.5
+    if not seen.any():
+        raise ValueError(f"{folder / 'seenpix.fits'}: the mask has no pixels")
+    res = _read_maps(folder / "residuals.fits") if (folder / "residuals.fits").is_file() else None
+    unknown = (hp.read_map(folder / "unknown.fits") > 0.5
+               if (folder / "unknown.fits").is_file() else None)
+    coverage = (hp.read_map(folder / "coverage.fits")
+                if (folder / "coverage.fits").is_file() else None)
+    return ReconstructionData(_read_maps(folder / "maps.fits"), res, seen, unknown, coverage,
+                              meta)
