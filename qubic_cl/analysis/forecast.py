@@ -80,19 +80,11 @@ def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
     """(nch, 3, npix) Planck-like sky maps [µK_CMB] at the nominal channel frequencies,
     smoothed by the channel beams if ``beam``."""
     from ..instrument.planck import smooth_to_beam
-    from ..sky.cmb import cmb_map
-    from ..sky.foregrounds import dust_maps, sync_maps
-    from ..sky.model import foreground_templates
-    s, nside = cfg.sky, cfg.nside
+    from ..sky.model import sky_at
     nus = np.array(channels, float) * 1e9
-    maps = np.repeat(cmb_map(nside, s.r, s.A_lens, seed=s.seed_cmb)[None], len(nus), axis=0)
-    dust_t, beta, sync_t = foreground_templates(cfg)
-    if case.dust and dust_t is not None:
-        maps += dust_maps(nus, dust_t, beta, s.T_d)
-    if case.number != 1 and sync_t is not None:
-        maps += sync_maps(nus, sync_t, s.beta_s)
+    maps = sky_at(cfg, nus, dust=case.dust, synchrotron=case.number != 1)
     for k, ch in enumerate(channels if beam else []):
-        maps[k] = smooth_to_beam(maps[k], ch, iter=3)
+        maps[k] = smooth_to_beam(maps[k], ch)
     return maps
 
 

@@ -14,7 +14,7 @@ from .foregrounds import beta_map, dust_maps, dust_template, read_template, sync
 from .maps import band_maps, subfrequency_maps
 
 __all__ = ["cmb_from_config", "foreground_templates", "foreground_maps", "band_sky",
-           "foreground_sky"]
+           "foreground_sky", "sky_at"]
 
 
 def cmb_from_config(cfg) -> np.ndarray:
@@ -49,6 +49,21 @@ def foreground_maps(cfg, nus, templates):
     dust = dust_maps(nus, dust_t, beta, s.T_d) if dust_t is not None else None
     sync = sync_maps(nus, sync_t, s.beta_s) if sync_t is not None else None
     return dust, sync
+
+
+def sky_at(cfg, nus, dust: bool = True, synchrotron: bool = True) -> np.ndarray:
+    """(n, 3, npix) the configuration's CMB plus (with ``dust`` / ``synchrotron``, when
+    the sky model has them) its foregrounds at the frequencies ``nus`` [Hz], unsmoothed
+    [µK_CMB] (e.g. the sky Planck-like channels see at their nominal frequencies)."""
+    s = cfg.sky
+    nus = np.asarray(nus, float)
+    maps = np.repeat(cmb_map(cfg.nside, s.r, s.A_lens, seed=s.seed_cmb)[None], len(nus), axis=0)
+    dust_t, beta, sync_t = foreground_templates(cfg)
+    if dust and dust_t is not None:
+        maps += dust_maps(nus, dust_t, beta, s.T_d)
+    if synchrotron and sync_t is not None:
+        maps += sync_maps(nus, sync_t, s.beta_s)
+    return maps
 
 
 def band_sky(cfg, sb: SubBands, cmb, templates):
