@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import sys
 import time
 from pathlib import Path
@@ -34,8 +35,9 @@ class _UserError(Exception):
 
 def _user_errors(command):
     """The one error wrapper of every command: a user's mistake (bad configuration or
-    input, missing or unwritable file) prints ``error: ...`` and exits with status 2,
-    without a traceback; Ctrl-C exits with status 130."""
+    input, a missing, damaged or unwritable file, a folder in use, not enough memory)
+    prints one ``error: ...`` line and exits with status 2, without a traceback; Ctrl-C
+    prints one line and exits with status 130."""
     @functools.wraps(command)
     def wrapper(args):
         from .config import ConfigError
@@ -45,8 +47,15 @@ def _user_errors(command):
         except (_UserError, ConfigError, ValueError, OSError, NoOpenCLError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        except MemoryError:
+            print("error: out of memory (the estimate of --dry-run was exceeded): reduce "
+                  "pointing.npointings, instrument.ndet, nside or bands.nsub",
+                  file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
-            print("interrupted", file=sys.stderr)
+            print("interrupted: finished files are kept and no file is half-written; "
+                  "the same command resumes a reconstruction from its PCG checkpoint and a "
+                  "Monte-Carlo from its last realisation", file=sys.stderr)
             return 130
     return wrapper
 
@@ -107,14 +116,41 @@ def _init(args):
     return 0
 
 
-def _simulate_steps(args):
+def _check_memory(args, need: int, what: str):
+    if not getattr(args, "ignore_memory", False):
+        from .preflight import check_memory
+        check_memory(need, what)
+
+
+def _check_realisation_memory(args, cfg, nrec: int):
+    """Memory check of one Monte-Carlo realisation (simulation and reconstruction held
+    together) with ``nrec`` maps per band."""
+    import copy
+
+    from .config import ConfigError
+    from .mapmaking.pipeline import estimate_memory
+    from .simulation import estimate
+    if getattr(args, "ignore_memory", False):
+        return
+    c = copy.deepcopy(cfg)
+    c.bands.nrec = nrec
+    try:
+        est = estimate(c)
+    except ConfigError:            # an nrec the configuration cannot take: said later
+        return
+    need = est["memory_total"] + sum(estimate_memory(c, est["nsamp"]).values())
+    _check_memory(args, need, f"one realisation (nrec {nrec})")
+
+
+def _simulate_steps(args, then_reconstruct: bool = False):
     """simulate: 0 when done (or after --dry-run)."""
-    from . import io
-    from .simulation import estimate, output_files, run_simulation, write_simulation
+    from . import folders
+    from .preflight import check_input_files
+    from .simulation import estimate, run_simulation, write_simulation
+    from .simulation.files import DERIVED_FOLDERS, PRODUCT_FILES
     cfg = _config(args)
+    check_input_files(cfg)
     est = estimate(cfg)
-    if not args.dry_run:
-        io.check_writable(output_files(cfg, cfg.output), overwrite=args.force)
     b = cfg.bands
     print(f"qubic-cl simulate: bands {b.bands} GHz, nside {cfg.nside}, {cfg.pointing.strategy} "
           f"pointing ({est['nsamp']} samples), nsub {b.nsub}/band ({b.rule}), nrec {b.nrec}/band, "
@@ -123,11 +159,36 @@ def _simulate_steps(args):
           f"~{est['seconds']:.0f} s, memory ~{_fmt_bytes(est['memory_total'])}")
     for k, v in est["memory"].items():
         print(f"    {k:<38} {_fmt_bytes(v)}")
+    if then_reconstruct:
+        from .mapmaking.pipeline import estimate_memory
+        rec_mem = sum(estimate_memory(cfg, est["nsamp"]).values())
+        print(f"reconstruction memory ~{_fmt_bytes(rec_mem)}")
+        _check_memory(args, rec_mem, "the reconstruction")
+    _check_memory(args, est["memory_total"], "the simulation")
     if args.dry_run:
         return 0
-    t0 = time.perf_counter()
-    sim = run_simulation(cfg, progress=not args.quiet)
-    written = write_simulation(sim, cfg.output)
+    out = folders.output_folder(cfg.output, "output folder (--out)")
+    with folders.claim(out, f"qubic-cl {args.command}"):
+        present = [p.name for pattern in PRODUCT_FILES for p in sorted(out.glob(pattern))]
+        if present and not args.force:
+            hint = ""
+            if (out / "reconstruction" / "pcg_state.npz").is_file():
+                hint = (" Its reconstruction was interrupted: `qubic-cl reconstruct` with the "
+                        "same configuration resumes it.")
+            elif args.command == "run":
+                hint = " `qubic-cl reconstruct` with the same configuration reconstructs it."
+            more = f" and {len(present) - 1} more file(s)" if len(present) > 1 else ""
+            raise _UserError(f"{out} holds a simulation ({present[0]} exists{more}); use "
+                             "--force to replace it (its "
+                             f"{' and '.join(f + '/' for f in DERIVED_FOLDERS)} folders go "
+                             "with it)." + hint)
+        removed = folders.replace(out, PRODUCT_FILES if args.force else (),
+                                  DERIVED_FOLDERS if args.force else ())
+        if removed:
+            print(f"removed {len(removed)} file(s)/folder(s) of the earlier product in {out}")
+        t0 = time.perf_counter()
+        sim = run_simulation(cfg, progress=not args.quiet)
+        written = write_simulation(sim, out)
     print(f"done in {time.perf_counter() - t0:.1f} s; timings: " +
           ", ".join(f"{k} {v:.1f} s" for k, v in sim.timings.items()))
     s = sim.summary()["patch"]
@@ -141,21 +202,41 @@ def _simulate_steps(args):
 def _reconstruct_steps(args):
     import numpy as np
 
-    from .mapmaking.files import write_reconstruction
-    from .mapmaking.pipeline import reconstruct
+    from . import folders
+    from .mapmaking.files import CHECKPOINT, PRODUCT_FILES, write_reconstruction
+    from .mapmaking.pipeline import estimate_memory, reconstruct
     from .simulation import load_simulation
     cfg = _config(args)
-    data = load_simulation(args.input or cfg.output, bands=cfg.bands.bands)
+    source = Path(args.input or cfg.output)
+    busy = folders.holder(source)
+    if busy is not None and busy.get("pid") != os.getpid():
+        raise folders.FolderBusyError(f"{source} is being written by another run "
+                                      f"({busy.get('command', '?')}, pid {busy.get('pid')})")
+    data = load_simulation(source, bands=cfg.bands.bands)
+    data.check_config(cfg)
+    nsamp = data.pointing.nsamp
+    _check_memory(args, sum(estimate_memory(cfg, nsamp).values()), "the reconstruction")
     out = Path(cfg.output) / "reconstruction" if args.recout is None else Path(args.recout)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "pcg_state.npz"
-    if ckpt.exists():
-        print(f"resuming the PCG from its checkpoint {ckpt}")
-    t0 = time.perf_counter()
-    rec = reconstruct(cfg, data.pointing, data.tods, data.true_maps, checkpoint=ckpt,
-                      progress=not args.quiet)
-    written = write_reconstruction(rec, cfg, out)
-    ckpt.unlink(missing_ok=True)
+    out = folders.output_folder(out, "reconstruction folder (--recout)")
+    with folders.claim(out, f"qubic-cl {args.command}"):
+        ckpt = out / CHECKPOINT
+        present = [p.name for p in map(out.joinpath, PRODUCT_FILES) if p.is_file()]
+        if getattr(args, "force", False):
+            removed = folders.replace(out, PRODUCT_FILES + (CHECKPOINT,))
+            if removed:
+                print(f"removed {len(removed)} file(s) of the earlier reconstruction in {out}")
+        elif present and not ckpt.exists():
+            raise _UserError(f"{out} holds a reconstruction ({present[0]} exists); use "
+                             "--force to replace it, or --recout to write elsewhere")
+        else:
+            folders.replace(out)                       # debris of interrupted writes only
+        if ckpt.exists():
+            print(f"resuming the PCG from its checkpoint {ckpt}")
+        t0 = time.perf_counter()
+        rec = reconstruct(cfg, data.pointing, data.tods, data.true_maps, checkpoint=ckpt,
+                          progress=not args.quiet)
+        written = write_reconstruction(rec, cfg, out)
+        ckpt.unlink(missing_ok=True)
     print(f"reconstruction ({rec.estimator} estimator, convolution {cfg.mapmaking.convolution})"
           f" in {time.perf_counter() - t0:.1f} s: {rec.niter} PCG iterations, "
           f"{'converged' if rec.converged else 'NOT converged'}")
@@ -182,7 +263,7 @@ def _reconstruct(args):
 
 @_user_errors
 def _run(args):
-    rc = _simulate_steps(args)
+    rc = _simulate_steps(args, then_reconstruct=True)
     if rc or args.dry_run:
         return rc
     args.input = None
@@ -193,14 +274,22 @@ def _run(args):
 @_user_errors
 def _spectra(args):
     """BB cross-spectra of the reconstructed maps (D_ℓ) and of their residuals (N_ℓ)."""
-    from .analysis.reconstruction_spectra import reconstruction_spectra
+    from . import folders
+    from .analysis.reconstruction_spectra import PRODUCT_FILES, reconstruction_spectra
     from .mapmaking.files import load_reconstruction
     cfg = _config(args)
     rec = load_reconstruction(Path(args.input) if args.input
                               else Path(cfg.output) / "reconstruction")
     out = Path(cfg.output) / "spectra" if args.recout is None else Path(args.recout)
-    t0 = time.perf_counter()
-    sp = reconstruction_spectra(rec, out, aposize_deg=args.aposize)
+    out = folders.output_folder(out, "spectra folder (--recout)")
+    with folders.claim(out, "qubic-cl spectra"):
+        present = [n for n in PRODUCT_FILES if (out / n).is_file()]
+        if present and not args.force:
+            raise _UserError(f"{out} holds spectra ({', '.join(present)}); use --force to "
+                             "replace them (the cached workspaces are kept)")
+        folders.replace(out, PRODUCT_FILES)
+        t0 = time.perf_counter()
+        sp = reconstruction_spectra(rec, out, aposize_deg=args.aposize)
     r = sp.result
     print(f"BB cross-spectra of {rec.maps.shape[0]} maps ({len(r['pairs'])} pairs), "
           f"{len(r['ell_eff'])} bins from l_eff = {r['ell_eff'][0]:.1f}, in "
@@ -225,11 +314,14 @@ def _forecast(args):
           f"{cfg.nside}, {cfg.instrument.ndet} detectors/band x {cfg.pointing.npointings}"
           f" pointings, {cfg.analysis.nreal} noise realisations, covariance "
           f"'{cfg.analysis.covariance}' -> {out}")
+    _check_realisation_memory(args, cfg, cfg.analysis.nrec_spectral_imaging)
     results = run_forecast(cfg, cases, out, progress=not args.quiet)
     print("sigma(r):")
     for c, f in results.items():
         print(f"  case {c} ({f['title']}): {f['sigma_r']:.4f} MCMC, {f['sigma_r_fisher']:.4f}"
               f" Fisher, <r> = {f['posterior']['r']['mean']:+.4f} (paper {f['paper_sigma_r']})")
+        for w in f.get("warnings", []):
+            print(f"    warning: {w}")
     print(f"wrote {out / 'report.md'}")
     return 0
 
@@ -238,8 +330,9 @@ def _forecast(args):
 def _noise(args):
     from .analysis.noise_study import noise_characterisation
     cfg = _config(args)
-    res = noise_characterisation(cfg, args.nrec, Path(cfg.output) / "forecast",
-                                 progress=not args.quiet)
+    out = Path(cfg.output) / "forecast"
+    _check_realisation_memory(args, cfg, max(args.nrec))
+    res = noise_characterisation(cfg, args.nrec, out, progress=not args.quiet)
     _print_written([f for r in res.values() for f in r["files"]])
     return 0
 
@@ -250,7 +343,18 @@ _HELP = {
            "--set 'mapmaking.estimator=\"none\"'",
     "quiet": "no progress bars",
     "small": "start from the built-in small configuration (the four cases in minutes)",
+    "memory": "run even when the memory estimate exceeds the memory available",
 }
+
+
+def _degrees(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be a number of degrees >= 0 (got {text!r})")
+    return v
 
 
 def _common(p, out_help: str, small: bool = False):
@@ -281,25 +385,34 @@ def main(argv=None) -> int:
         s.add_argument("--force", action="store_true", help="overwrite existing outputs")
         s.add_argument("--dry-run", action="store_true",
                        help="print the memory and time estimate and stop")
+        s.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
     r = sub.add_parser("reconstruct", help="reconstruct the sub-band maps by PCG")
     _common(r, "simulation folder (default: the config's 'output')")
     r.add_argument("--input", help="folder with tod.h5, pointing.h5 (default --out)")
     r.add_argument("--recout", help="output folder (default <out>/reconstruction)")
+    r.add_argument("--force", action="store_true",
+                   help="replace an earlier reconstruction in the output folder")
+    r.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
     sp = sub.add_parser("spectra", help="BB cross-spectra of the reconstructed maps")
     _common(sp, "simulation folder (default: the config's 'output')")
     sp.add_argument("--input", help="reconstruction folder (default <out>/reconstruction)")
     sp.add_argument("--recout", help="output folder (default <out>/spectra)")
-    sp.add_argument("--aposize", type=float, default=10.0, help="C1 apodisation [deg]")
+    sp.add_argument("--aposize", type=_degrees, default=10.0,
+                    help="C1 apodisation of the patch mask [deg], >= 0 (default 10)")
+    sp.add_argument("--force", action="store_true",
+                    help="replace earlier spectra in the output folder")
     for name, helptext in (("fit", "sigma(r) of one of the paper's four cases"),
                            ("forecast", "sigma(r) of the paper's four cases and a report")):
         f = sub.add_parser(name, help=helptext)
         _common(f, "output root (default: the config's 'output')", small=True)
+        f.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
         if name == "fit":
             f.add_argument("--case", type=int, help="1, 2, 3 or 4 (default: all four)")
     nz = sub.add_parser("noise", help="noise C(theta) and sub-band correlations (Monte-Carlo)")
     _common(nz, "output root (default: the config's 'output')", small=True)
     nz.add_argument("--nrec", type=int, nargs="+", default=[2, 3, 4, 5],
                     help="maps per band to study (default 2 3 4 5)")
+    nz.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
     args = ap.parse_args(argv)
     return {"noise": _noise, "devices": _devices, "init": _init, "simulate": _simulate,
             "reconstruct": _reconstruct, "run": _run, "spectra": _spectra,

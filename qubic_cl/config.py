@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tomllib
+import numpy as np
 
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
            "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "SimulationConfig",
@@ -114,6 +115,12 @@ class PointingConfig:
         for name in ("duration", "angspeed", "angspeed_psi"):
             _require(getattr(self, name) > 0, f"{p}.{name}", "must be > 0", getattr(self, name))
         _require(self.maxpsi >= 0, f"{p}.maxpsi", "must be >= 0 deg", self.maxpsi)
+        try:
+            from .pointing import julian_date
+            julian_date(self.date_obs, 0.0)
+        except ValueError:
+            raise ConfigError(f"{p}.date_obs: expected 'YYYY-MM-DD HH:MM:SS' UTC "
+                              f"(got {self.date_obs!r})") from None
         if self.strategy == "file":
             _require(bool(self.file) and Path(self.file).is_file(), f"{p}.file",
                      "file not found", self.file)
@@ -308,6 +315,7 @@ class SimulationConfig:
     analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
 
     def validate(self):
+        _check_types(self, "")
         _require(isinstance(self.nside, int) and 1 <= self.nside <= 8192
                  and self.nside & (self.nside - 1) == 0, "nside",
                  "must be a power of 2 in [1, 8192]", self.nside)
@@ -431,8 +439,33 @@ def _build(sec, sub, name):
     return sec(**sub)
 
 
+#: seeds feed numpy's SeedSequence / default_rng and healpy's legacy global generator
+SEED_MAX = 2 ** 32 - 1
+
+
+def _scalar(v, default, name):
+    """v checked against the type of ``default`` (TOML's bool / int / float / str), numpy
+    scalars accepted; returns the value as the Python type."""
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(default, bool):
+        ok = isinstance(v, bool)
+    elif isinstance(default, int):
+        ok = isinstance(v, int) and not isinstance(v, bool)
+    elif isinstance(default, float):
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        v = float(v) if ok else v
+    else:
+        ok = isinstance(v, type(default))
+    if not ok:
+        raise ConfigError(f"{name}: expected {type(default).__name__} (got {v!r})")
+    return v
+
+
 def _check_types(obj, prefix):
-    """TOML gives int/float/str/bool/list: check each value against its default's type."""
+    """Check each value against its default's type (TOML gives int / float / str / bool /
+    list), the elements of lists against the default's elements, and seeds against
+    [0, SEED_MAX]."""
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         name = f"{prefix}{f.name}"
@@ -440,18 +473,18 @@ def _check_types(obj, prefix):
             _check_types(v, name + ".")
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if isinstance(default, bool):
-            ok = isinstance(v, bool)
-        elif isinstance(default, int):
-            ok = isinstance(v, int) and not isinstance(v, bool)
-        elif isinstance(default, float):
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            if ok:
-                setattr(obj, f.name, float(v))
+        if isinstance(default, list):
+            if isinstance(v, tuple):
+                v = list(v)
+            if not isinstance(v, list):
+                raise ConfigError(f"{name}: expected a list (got {v!r})")
+            if default:
+                v = [_scalar(x, default[0], f"{name}[{i}]") for i, x in enumerate(v)]
         else:
-            ok = isinstance(v, type(default))
-        if not ok:
-            raise ConfigError(f"{name}: expected {type(default).__name__} (got {v!r})")
+            v = _scalar(v, default, name)
+        if f.name.startswith("seed") and not 0 <= v <= SEED_MAX:
+            raise ConfigError(f"{name}: must be an integer in [0, 2**32 - 1] (got {v!r})")
+        setattr(obj, f.name, v)
 
 
 def _toml_value(v):

@@ -11,7 +11,7 @@ date, as the reference does).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -51,7 +51,7 @@ def _ry(a):
 def julian_date(date_obs: str, time) -> np.ndarray:
     """Julian date (UTC) of ``date_obs`` ('YYYY-MM-DD HH:MM:SS', UTC) + ``time`` [s]."""
     try:
-        t0 = datetime.fromisoformat(str(date_obs)).replace(tzinfo=timezone.utc)
+        t0 = datetime.fromisoformat(str(date_obs)).replace(tzinfo=UTC)
     except ValueError as exc:
         raise ValueError(f"date_obs: expected 'YYYY-MM-DD HH:MM:SS' (got {date_obs!r})") from exc
     return 2440587.5 + (t0.timestamp() + np.asarray(time, float)) / 86400.0

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write
+from .io import InputFileError, atomic_write
 from .pointing import Pointing
 
 __all__ = ["FORMAT_VERSION", "load_pointing", "save_pointing"]
@@ -44,9 +44,10 @@ _DATASETS = {"azimuth": "deg", "elevation": "deg", "pitch": "deg", "angle_hwp": 
 _ATTRS = ("date_obs", "latitude", "longitude", "period", "fix_az", "format_version")
 
 
-def save_pointing(path, pointing: Pointing) -> Path:
+def save_pointing(path, pointing: Pointing, attrs: dict | None = None) -> Path:
     """Write ``pointing`` to the HDF5 file ``path`` (layout in the module docstring),
-    atomically; returns the path. The destination folder must exist."""
+    atomically; returns the path. The destination folder must exist. ``attrs``: extra
+    file attributes (e.g. the provenance record)."""
     import h5py
 
     if not isinstance(pointing, Pointing):
@@ -66,6 +67,7 @@ def save_pointing(path, pointing: Pointing) -> Path:
             f.attrs["longitude"] = float(pointing.longitude)
             f.attrs["period"] = float(pointing.period)
             f.attrs["fix_az"] = bool(pointing.fix_az)
+            f.attrs.update(attrs or {})
             for name, unit in _DATASETS.items():
                 f.create_dataset(name, data=np.asarray(getattr(pointing, name), np.float64))
                 f[name].attrs["units"] = unit
@@ -77,7 +79,8 @@ def save_pointing(path, pointing: Pointing) -> Path:
 
 def _attr(f, path, name):
     if name not in f.attrs:
-        raise ValueError(f"{path}: not a qubic_cl pointing file, missing attribute '{name}'")
+        raise InputFileError(f"{path}: not a qubic_cl pointing file, missing attribute "
+                             f"'{name}'")
     v = f.attrs[name]
     return v.decode() if isinstance(v, bytes) else v
 
@@ -85,9 +88,10 @@ def _attr(f, path, name):
 def load_pointing(path) -> Pointing:
     """Read a :class:`Pointing` written by :func:`save_pointing`.
 
-    Raises FileNotFoundError if ``path`` does not exist, ValueError naming the file and
-    the item if it is not HDF5, lacks a dataset/attribute, has a newer format_version,
-    or holds inconsistent arrays.
+    Raises FileNotFoundError if ``path`` does not exist, :class:`~qubic_cl.io.InputFileError`
+    (a ValueError) naming the file and the item if it is not readable HDF5, not a qubic_cl
+    pointing file, lacks a dataset/attribute, has a newer format_version, or holds
+    inconsistent arrays.
     """
     import h5py
 
@@ -97,27 +101,47 @@ def load_pointing(path) -> Pointing:
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise ValueError(f"{path}: not a readable HDF5 pointing file ({exc})") from exc
-    with f:
-        attrs = {name: _attr(f, path, name) for name in _ATTRS}
-        if int(attrs["format_version"]) > FORMAT_VERSION:
-            raise ValueError(f"{path}: format_version {attrs['format_version']} is newer "
-                             f"than this reader (<= {FORMAT_VERSION})")
-        data = {}
-        for name in (*_DATASETS, "rotations"):
-            if name not in f:
-                if name == "rotations":
-                    continue
-                raise ValueError(f"{path}: missing dataset '{name}'")
-            if not isinstance(f[name], h5py.Dataset):
-                # a malformed file (its content, not the argument's type)
-                raise ValueError(f"{path}: '{name}' is not a dataset")  # noqa: TRY004
-            data[name] = f[name][()]
+        raise InputFileError(f"{path}: not a readable HDF5 pointing file ({exc})") from exc
+    try:
+        with f:
+            attrs, data = _read(f, path)
+    except OSError as exc:          # a readable header, damaged data
+        raise InputFileError(f"{path}: damaged pointing file, its data cannot be read "
+                             f"({exc})") from exc
     try:
         return Pointing(data["azimuth"], data["elevation"], data["pitch"], data["angle_hwp"],
                         time=data["time"], date_obs=str(attrs["date_obs"]),
                         latitude=float(attrs["latitude"]), longitude=float(attrs["longitude"]),
                         period=float(attrs["period"]), fix_az=bool(attrs["fix_az"]),
                         rotations=data.get("rotations"))
-    except ValueError as exc:
-        raise ValueError(f"{path}: invalid pointing data: {exc}") from exc
+    except (ValueError, TypeError) as exc:
+        raise InputFileError(f"{path}: invalid pointing data: {exc}") from exc
+
+
+def _read(f, path: Path):
+    import h5py
+
+    fmt = _attr(f, path, "format")
+    if fmt != _FORMAT:
+        raise InputFileError(f"{path}: not a qubic_cl pointing file (its format is {fmt!r}, "
+                             f"expected {_FORMAT!r})")
+    attrs = {name: _attr(f, path, name) for name in _ATTRS}
+    try:
+        version = int(attrs["format_version"])
+    except (TypeError, ValueError) as exc:
+        raise InputFileError(f"{path}: attribute 'format_version' is not an integer "
+                             f"({attrs['format_version']!r})") from exc
+    if version > FORMAT_VERSION:
+        raise InputFileError(f"{path}: format_version {version} is newer than this reader "
+                             f"(<= {FORMAT_VERSION}); update qubic_cl")
+    data = {}
+    for name in (*_DATASETS, "rotations"):
+        if name not in f:
+            if name == "rotations":
+                continue
+            raise InputFileError(f"{path}: missing dataset '{name}'")
+        if not isinstance(f[name], h5py.Dataset):
+            # a malformed file (its content, not the argument's type)
+            raise InputFileError(f"{path}: '{name}' is not a dataset")  # noqa: TRY004
+        data[name] = f[name][()]
+    return attrs, data

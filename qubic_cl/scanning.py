@@ -368,6 +368,5 @@ def nsamp_from_config(cfg) -> int:
         return (p.npointings // p.nhwp_angles) * p.nhwp_angles
     if p.strategy == "sweeping":
         return int(np.ceil(p.duration * 3600 / p.period))
-    import h5py
-    with h5py.File(p.file, "r") as f:
-        return int(f["azimuth"].shape[0])
+    from .pointing_io import load_pointing
+    return load_pointing(p.file).nsamp

@@ -17,7 +17,9 @@ already there (a killed run resumes; nothing finished is recomputed):
   ``workspaces/``.
 * ``case<N>/fit.json``, ``chain.npz``, ``triangle.png``, ``spectra.png``: the likelihood
   (spec 8.4): data = mean signal spectra − mean noise spectra, covariance, emcee
-  posterior and Fisher σ from the same covariance.
+  posterior and Fisher σ from the same covariance; ``fit.json`` ``"warnings"``: the
+  sanity checks of ``analysis.diagnostics`` (posterior at a prior edge, χ² at the best
+  fit far from ndof, chain too short), also logged.
 * ``report.md`` and ``forecast.json`` (``analysis.report``): the table of σ(r) per case
   and their ordering.
 
@@ -49,11 +51,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import folders, provenance
+from ..io import load_npz
 from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
 from .montecarlo import check_output_folder, noise_maps
 from .report import write_report
 
 __all__ = ["run_forecast"]
+
+RECOMPUTE = "delete it and run the same command again to recompute it"
 
 
 def _sky_reconstruction(cfg, case, out, log) -> dict:
@@ -72,8 +78,7 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
                  converged=rec.converged)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
             f"{time.perf_counter() - t:.0f} s")
-    with np.load(path) as f:
-        return {k: f[k] for k in f.files}
+    return load_npz(path, hint=RECOMPUTE)
 
 
 def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
@@ -106,9 +111,9 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     key = _binning_key(cfg, case, channels)
     path = out / f"case{case.number}" / "spectra.npz"
     if path.is_file():
-        with np.load(path) as f:
-            if str(f["key"]) == key:
-                return {k: f[k] for k in f.files}
+        cached = load_npz(path, hint=RECOMPUTE)
+        if str(cached.get("key")) == key:
+            return cached
         log(f"  case {case.number}: binning or map list changed, spectra recomputed")
     seen = noise["seenpix"]
     if not np.array_equal(seen, sky["seenpix"]):
@@ -167,6 +172,13 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     from .. import plots
     from ..io import save_npz, save_text
     from .covmat import data_vector
+    from .diagnostics import (
+        best_sample,
+        chain_length_warnings,
+        chi2_warnings,
+        prior_edge_warnings,
+        steps_over_tau,
+    )
     from .fisher_matrix import fisher
     from .likelihood import sample
     from .model import PARAM_NAMES, SkyModel
@@ -188,6 +200,16 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     t_mcmc = time.perf_counter() - t
     fis = fisher(model, params, cov, fiducial={n: fid[n] for n in params.free_names})
     kept = a.nsteps - a.discard
+    names = params.free_names
+    theta_best = best_sample(res.chain, res.log_prob)
+    chi2_best = float(res.likelihood.chi2(theta_best)[0])
+    ndof = int(data.size) - params.nfree
+    warnings = (
+        prior_edge_warnings(res.flat_chain, names, [p.min for p in params.free],
+                            [p.max for p in params.free],
+                            uniform=[p.prior == "uniform" for p in params.free])
+        + chi2_warnings(chi2_best, data.size, params.nfree)
+        + chain_length_warnings(res.autocorr_time, kept, names))
     summary = {
         "case": case.number, "title": case.title, "free": list(params.free_names),
         "maps": [str(x) for x in sp["labels"]], "nspec": int(sp["signal"].shape[1]),
@@ -198,11 +220,15 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         "posterior": res.summary, "sigma_r": res.summary["r"]["std"],
         "sigma_r_fisher": float(fis.sigma[0]), "fisher_sigma": fis.as_dict(),
         "chi2_fiducial": float(res.likelihood.chi2(params.fiducial)[0]),
-        "ndata": int(data.size),
+        "best_fit": {n: float(v) for n, v in zip(names, theta_best)},
+        "chi2_best": chi2_best, "ndata": int(data.size), "ndof": ndof,
+        "chi2_best_over_ndof": chi2_best / ndof if ndof > 0 else None,
         "acceptance_fraction": float(np.mean(res.acceptance_fraction)),
         "autocorr_time": [float(x) for x in res.autocorr_time],
-        "kept_steps_over_tau": float(kept / np.nanmax(res.autocorr_time)),
+        "kept_steps_over_tau": steps_over_tau(kept, res.autocorr_time),
         "mcmc_seconds": t_mcmc, "paper_sigma_r": PAPER_SIGMA_R[case.number],
+        "warnings": warnings,
+        "provenance": provenance.record(cfg),
     }
     save_npz(folder / "chain.npz", chain=res.chain, log_prob=res.log_prob,
              names=np.array(params.free_names), data=data, cov=cov,
@@ -218,11 +244,10 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     plots.plot_bb_data_model(folder / "spectra.png", sp["ell_eff"], data.reshape(nspec, nbins),
                              err, model.flat(fid_full).reshape(nspec, nbins),
                              _pair_labels(list(sp["labels"])))
-    if summary["kept_steps_over_tau"] < 50:
-        log(f"  case {case.number}: warning: the chain is only {summary['kept_steps_over_tau']:.0f}"
-            f" autocorrelation times long (emcee advises ≥ 50): raise analysis.nsteps")
     log(f"  case {case.number} ({case.title}): sigma(r) = {summary['sigma_r']:.4f} (MCMC), "
         f"{summary['sigma_r_fisher']:.4f} (Fisher); paper {PAPER_SIGMA_R[case.number]}")
+    for w in warnings:
+        log(f"  case {case.number}: warning: {w}")
     return summary
 
 
@@ -245,21 +270,22 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
     for c in cases:
         case_config(cfg, CASES[c])               # nrec / nsub consistency, before any work
     out = Path(cfg.output) / "forecast" if out is None else Path(out)
-    check_output_folder(cfg, out)
-    t0 = time.perf_counter()
-    results = {}
-    noise = {}
-    for c in cases:
-        case = CASES[c]
-        cc = case_config(cfg, case)
-        nrec = cc.bands.nrec
-        if nrec not in noise:
-            log(f"noise Monte-Carlo, nrec {nrec} per band ({cfg.analysis.nreal} realisations)")
-            noise[nrec] = noise_maps(cfg, nrec, out, progress, log)
-        sky = _sky_reconstruction(cfg, case, out, log)
-        sp = _case_spectra(cfg, case, out, noise[nrec], sky, progress, log)
-        results[c] = _fit_case(cfg, case, sp, out, log)
-    report = write_report(cfg, out)
-    log(f"forecast of case(s) {', '.join(map(str, cases))} in {time.perf_counter() - t0:.0f} s;"
-        f" report: {report}")
-    return results
+    with folders.claim(folders.output_folder(out), "qubic-cl forecast", log=log):
+        check_output_folder(cfg, out)
+        t0 = time.perf_counter()
+        results = {}
+        noise = {}
+        for c in cases:
+            case = CASES[c]
+            cc = case_config(cfg, case)
+            nrec = cc.bands.nrec
+            if nrec not in noise:
+                log(f"noise Monte-Carlo, nrec {nrec} per band ({cfg.analysis.nreal} realisations)")
+                noise[nrec] = noise_maps(cfg, nrec, out, progress, log)
+            sky = _sky_reconstruction(cfg, case, out, log)
+            sp = _case_spectra(cfg, case, out, noise[nrec], sky, progress, log)
+            results[c] = _fit_case(cfg, case, sp, out, log)
+        report = write_report(cfg, out)
+        log(f"forecast of case(s) {', '.join(map(str, cases))} in {time.perf_counter() - t0:.0f} s;"
+            f" report: {report}")
+        return results

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import RENAMED
+from ..io import InputFileError, load_npz, read_json
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
            "load_realizations", "noise_maps", "check_output_folder"]
@@ -76,10 +77,13 @@ def load_realizations(paths) -> dict:
         raise ValueError("paths: no realisation files")
     maps, seeds = [], []
     for p in paths:
-        with np.load(p) as f:
-            maps.append(f["maps"])
-            seeds.append(int(f["seed_planck"]))
-            seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
+        f = load_npz(p, hint="delete it and run the same command again to recompute it")
+        missing = {"maps", "seed_planck", "seenpix", "nus", "fwhm"} - set(f)
+        if missing:
+            raise InputFileError(f"{p}: not a noise realisation (no {', '.join(sorted(missing))})")
+        maps.append(f["maps"])
+        seeds.append(int(f["seed_planck"]))
+        seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
     return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
                 seed_planck=np.array(seeds))
 
@@ -113,7 +117,7 @@ def check_output_folder(cfg, out):
     f = out / "forecast_config.json"
     mine = _fingerprint(cfg)
     if f.is_file():
-        theirs = json.loads(f.read_text())
+        theirs = read_json(f)
         for (section, old), new in RENAMED.items():     # records of earlier versions
             if old in theirs.get(section, {}):
                 theirs[section][new] = theirs[section].pop(old)

@@ -45,6 +45,7 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
     """Run (or resume) the noise Monte-Carlo for each nrec in ``nrecs`` and characterise
     the noise maps; returns {nrec: summary dict}. ``out``: default ``<output>/forecast``
     (the forecast's folder, whose noise realisations are reused)."""
+    from .. import folders
     from ..config import ConfigError
     from ..io import save_npz
     from ..plots import plot_angular_correlation, plot_band_correlation_matrix
@@ -58,41 +59,42 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
             raise ConfigError(f"nrec: must be in [1, 5] (got {n})")
         check_nrec(cfg, n, f"nrec = {n}")
     out = Path(cfg.output) / "forecast" if out is None else Path(out)
-    check_output_folder(cfg, out)
-    results = {}
-    for n in nrecs:
-        log(f"noise Monte-Carlo, nrec {n} per band ({cfg.analysis.nreal} realisations)")
-        data = noise_maps(cfg, n, out, progress, log)
-        maps, seen, nus = data["maps"].astype(np.float64), data["seenpix"], data["nus"]
-        nmaps = maps.shape[1]
-        theta, C, err = angular_correlation(maps, seen, nbins=nbins,
-                                            theta_max_deg=theta_max_deg,
-                                            realization_axis=0, max_pixels=max_pixels)
-        zero = first_zero_crossing(theta, C)
-        R, labels, R_err = band_correlation_matrix(maps, seen, nus=nus)
-        nb = len(cfg.bands.bands)
-        neigh = neighbour_correlation(R, n, nb)
-        folder = out / f"noise_nrec{n}"
-        save_npz(folder / "correlations.npz", theta=theta, C=C, C_err=err, zero=zero, R=R,
-                 R_err=R_err, labels=np.array(labels), nus=nus)
-        lab = [f"{s} {nu / 1e9:.1f} GHz" for nu in nus for s in "IQU"]
-        plot_angular_correlation(folder / "ctheta.png", theta, C, lab, err=err,
-                                 title=f"noise C(θ)/C(0), nrec {n} per band")
-        plot_band_correlation_matrix(folder / "band_correlation.png", R, labels,
-                                     title=f"noise correlation, Stokes × sub-band, nrec {n}")
-        # Stokes × Stokes of the same sub-band: off-diagonal blocks of R
-        cross = [R[s * nmaps + i, t * nmaps + i] for i in range(nmaps)
-                 for s in range(3) for t in range(s + 1, 3)]
-        results[n] = {"nus_GHz": [float(x) / 1e9 for x in nus], "zero_deg": zero.tolist(),
-                      "neighbour_correlation_IQU": neigh.tolist(),
-                      "max_abs_stokes_correlation": float(np.max(np.abs(cross))),
-                      "files": [str(folder / x) for x in
-                                ("correlations.npz", "ctheta.png", "band_correlation.png")]}
-        log(f"  nrec {n}: first zero of C(θ) [deg], I/Q/U per map: " + "; ".join(
-            f"{nu / 1e9:.0f} GHz " + "/".join(f"{z:.1f}" for z in zrow)
-            for nu, zrow in zip(nus, zero)))
-        if n >= 2:
-            log("  neighbouring sub-bands correlation I/Q/U: " +
-                "/".join(f"{v:+.2f}" for v in neigh) + "; largest |Stokes x Stokes| "
-                f"correlation {results[n]['max_abs_stokes_correlation']:.2f}")
-    return results
+    with folders.claim(folders.output_folder(out), "qubic-cl noise", log=log):
+        check_output_folder(cfg, out)
+        results = {}
+        for n in nrecs:
+            log(f"noise Monte-Carlo, nrec {n} per band ({cfg.analysis.nreal} realisations)")
+            data = noise_maps(cfg, n, out, progress, log)
+            maps, seen, nus = data["maps"].astype(np.float64), data["seenpix"], data["nus"]
+            nmaps = maps.shape[1]
+            theta, C, err = angular_correlation(maps, seen, nbins=nbins,
+                                                theta_max_deg=theta_max_deg,
+                                                realization_axis=0, max_pixels=max_pixels)
+            zero = first_zero_crossing(theta, C)
+            R, labels, R_err = band_correlation_matrix(maps, seen, nus=nus)
+            nb = len(cfg.bands.bands)
+            neigh = neighbour_correlation(R, n, nb)
+            folder = out / f"noise_nrec{n}"
+            save_npz(folder / "correlations.npz", theta=theta, C=C, C_err=err, zero=zero, R=R,
+                     R_err=R_err, labels=np.array(labels), nus=nus)
+            lab = [f"{s} {nu / 1e9:.1f} GHz" for nu in nus for s in "IQU"]
+            plot_angular_correlation(folder / "ctheta.png", theta, C, lab, err=err,
+                                     title=f"noise C(θ)/C(0), nrec {n} per band")
+            plot_band_correlation_matrix(folder / "band_correlation.png", R, labels,
+                                         title=f"noise correlation, Stokes × sub-band, nrec {n}")
+            # Stokes × Stokes of the same sub-band: off-diagonal blocks of R
+            cross = [R[s * nmaps + i, t * nmaps + i] for i in range(nmaps)
+                     for s in range(3) for t in range(s + 1, 3)]
+            results[n] = {"nus_GHz": [float(x) / 1e9 for x in nus], "zero_deg": zero.tolist(),
+                          "neighbour_correlation_IQU": neigh.tolist(),
+                          "max_abs_stokes_correlation": float(np.max(np.abs(cross))),
+                          "files": [str(folder / x) for x in
+                                    ("correlations.npz", "ctheta.png", "band_correlation.png")]}
+            log(f"  nrec {n}: first zero of C(θ) [deg], I/Q/U per map: " + "; ".join(
+                f"{nu / 1e9:.0f} GHz " + "/".join(f"{z:.1f}" for z in zrow)
+                for nu, zrow in zip(nus, zero)))
+            if n >= 2:
+                log("  neighbouring sub-bands correlation I/Q/U: " +
+                    "/".join(f"{v:+.2f}" for v in neigh) + "; largest |Stokes x Stokes| "
+                    f"correlation {results[n]['max_abs_stokes_correlation']:.2f}")
+        return results

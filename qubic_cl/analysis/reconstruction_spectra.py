@@ -3,11 +3,14 @@
 D_ℓ^BB of every pair of reconstructed maps and N_ℓ^BB of their residuals (when the sky
 is known), with NaMaster on the C1-apodised patch mask (``spectra.CrossSpectra``, B
 purification, beam of each map from its FWHM). Writes ``spectra.npz`` (``ell_eff``,
-``nus_GHz``, ``pairs`` (i ≤ j), ``Dl_BB`` and ``Nl_BB`` (nmaps, nmaps, nbins) [µK²]) and
+``nus_GHz``, ``pairs`` (i ≤ j), ``Dl_BB`` and ``Nl_BB`` (nmaps, nmaps, nbins) [µK²],
+``provenance``: JSON of the qubic_cl version, the apodisation and the reconstruction's
+configuration) and
 ``spectra_bb.png``; the coupling workspaces are cached in ``workspaces/``.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +20,10 @@ import numpy as np
 from .. import io
 from .spectra import Binning, CacheStats, CrossSpectra, make_mask, spectrum_pairs
 
-__all__ = ["ReconstructionSpectra", "reconstruction_spectra"]
+__all__ = ["PRODUCT_FILES", "ReconstructionSpectra", "reconstruction_spectra"]
+
+#: the files of a spectra product (the workspace cache beside them is kept)
+PRODUCT_FILES = ("spectra.npz", "spectra_bb.png")
 
 
 @dataclass
@@ -44,6 +50,11 @@ def reconstruction_spectra(rec, out, aposize_deg: float = 10.0) -> Reconstructio
                   pairs=np.array(spectrum_pairs(rec.maps.shape[0])), Dl_BB=cs.compute(rec.maps))
     if rec.residuals is not None:
         result["Nl_BB"] = cs.compute(rec.residuals)
+    from .. import __version__
+    result["provenance"] = np.array(json.dumps(
+        {"qubic_cl_version": __version__, "aposize_deg": aposize_deg,
+         "reconstruction": {k: rec.metadata.get(k) for k in ("config", "versions",
+                                                            "estimator", "niter")}}))
     written = [io.save_npz(out / "spectra.npz", **result)]
     shown = {{"Dl_BB": "maps", "Nl_BB": "residuals"}[k]: result[k]
              for k in ("Dl_BB", "Nl_BB") if k in result}

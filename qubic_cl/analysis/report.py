@@ -1,6 +1,6 @@
-"""The forecast report: ``report.md`` (the table of σ(r) per case, the configuration and
-the ordering of the cases against the paper's) and ``forecast.json`` (every case's fit
-summary), from the ``case<N>/fit.json`` files of a forecast folder."""
+"""The forecast report: ``report.md`` (the table of σ(r) per case, the configuration, each
+case's warnings and the ordering of the cases against the paper's) and ``forecast.json``
+(every case's fit summary), from the ``case<N>/fit.json`` files of a forecast folder."""
 from __future__ import annotations
 
 import json
@@ -17,13 +17,13 @@ def _ordering(sig: dict) -> tuple:
 
 def write_report(cfg, out) -> Path:
     """``report.md`` and ``forecast.json`` from every ``case<N>/fit.json`` in ``out``."""
-    from ..io import save_text
+    from ..io import read_json, save_text
     out = Path(out)
     fits = {}
     for c in CASES:
         f = out / f"case{c}" / "fit.json"
         if f.is_file():
-            fits[c] = json.loads(f.read_text())
+            fits[c] = read_json(f)
     a, m = cfg.analysis, cfg.mapmaking
     lines = [
         "# qubic_cl forecast: σ(r) for the seed paper's four cases", "",
@@ -51,6 +51,18 @@ def write_report(cfg, out) -> Path:
             f"{f['sigma_r_fisher']:.4f} | {p['mean']:+.4f} | {p['upper95']:.4f} | "
             f"{f['acceptance_fraction']:.2f} | {f['kept_steps_over_tau']:.0f} | "
             f"{f['paper_sigma_r']} |")
+    lines += ["", "## Warnings", "",
+              "Sanity checks of each fit (`analysis.diagnostics`): posterior at a uniform "
+              "prior's edge, χ² at the best fit far from ndof, chain too short for its "
+              "autocorrelation time.", ""]
+    for c, f in fits.items():
+        w = f.get("warnings")
+        if w is None:
+            lines.append(f"- case {c}: not checked (fit.json written before the checks)")
+        elif not w:
+            lines.append(f"- case {c}: none")
+        else:
+            lines += [f"- case {c}: {x}" for x in w]
     lines.append("")
     ordering = None
     if len(fits) == len(CASES):

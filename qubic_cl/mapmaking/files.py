@@ -30,12 +30,17 @@ __all__ = ["reconstruction_files", "write_reconstruction", "load_reconstruction"
            "ReconstructionData", "versions"]
 
 
+#: the files of a reconstruction product, and the PCG checkpoint kept until it is written
+PRODUCT_FILES = ("maps.fits", "residuals.fits", "coverage.fits", "seenpix.fits", "unknown.fits",
+                 "convergence.json", "metadata.json", "maps.png", "convergence.png",
+                 "residual_profile.png")
+CHECKPOINT = "pcg_state.npz"
+
+
 def reconstruction_files(out) -> list:
     """Every file :func:`write_reconstruction` may write into ``out``."""
     out = Path(out)
-    return [out / n for n in ("maps.fits", "residuals.fits", "coverage.fits", "seenpix.fits",
-                              "unknown.fits", "convergence.json", "metadata.json", "maps.png",
-                              "convergence.png", "residual_profile.png")]
+    return [out / n for n in PRODUCT_FILES]
 
 
 def versions() -> dict:
@@ -114,8 +119,7 @@ class ReconstructionData:
 
 
 def _read_maps(path: Path) -> np.ndarray:
-    m = np.array(hp.read_map(path, field=None, dtype=np.float64))
-    return m.reshape(-1, 3, m.shape[-1])
+    return io.read_iqu_maps(path)
 
 
 def load_reconstruction(folder) -> ReconstructionData:
@@ -126,14 +130,14 @@ def load_reconstruction(folder) -> ReconstructionData:
         if not (folder / name).is_file():
             raise FileNotFoundError(f"{folder / name} not found (run qubic-cl reconstruct "
                                     "first)")
-    meta = json.loads((folder / "metadata.json").read_text())
-    seen = hp.read_map(folder / "seenpix.fits") > 0.5
+    meta = io.read_json(folder / "metadata.json")
+    seen = io.read_map(folder / "seenpix.fits") > 0.5
     if not seen.any():
         raise ValueError(f"{folder / 'seenpix.fits'}: the mask has no pixels")
     res = _read_maps(folder / "residuals.fits") if (folder / "residuals.fits").is_file() else None
-    unknown = (hp.read_map(folder / "unknown.fits") > 0.5
+    unknown = (io.read_map(folder / "unknown.fits") > 0.5
                if (folder / "unknown.fits").is_file() else None)
-    coverage = (hp.read_map(folder / "coverage.fits")
+    coverage = (io.read_map(folder / "coverage.fits")
                 if (folder / "coverage.fits").is_file() else None)
     return ReconstructionData(_read_maps(folder / "maps.fits"), res, seen, unknown, coverage,
                               meta)

@@ -9,16 +9,21 @@ Checkpoints: with ``checkpoint=path`` the full state (x, r, d, δ, iteration, hi
 a fingerprint of b) is written atomically every ``checkpoint_every`` iterations and at the
 end; a later call with the same path and the same b resumes from it. Because every
 operation is deterministic (the OpenCL Hᵀ included), a resumed run reaches bit for bit
-the answer of an uninterrupted one.
+the answer of an uninterrupted one. A checkpoint that cannot be read (truncated, not an
+npz archive, missing arrays, arrays of the wrong shape) raises
+:class:`~qubic_cl.io.InputFileError`; one of another right-hand side raises ValueError.
 """
 from __future__ import annotations
 
 import hashlib
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ..io import InputFileError
 
 __all__ = ["pcg", "PCGResult"]
 
@@ -43,6 +48,50 @@ def _fingerprint(b) -> str:
 def _save(path: Path, **state):
     from ..io import save_npz
     save_npz(path, **state)
+
+
+_STATE = ("x", "r", "d", "delta", "iteration", "fingerprint", "converged", "h_iter", "h_res",
+          "h_time")
+_RESTART = "delete it to restart the PCG from the beginning"
+
+
+def _load(path: Path) -> dict:
+    """The arrays of the checkpoint ``path``; InputFileError if it is damaged or foreign."""
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic not in (b"PK\x03\x04", b"PK\x05\x06"):     # the zip signatures np.load knows
+        raise InputFileError(f"checkpoint: {path} is not a PCG checkpoint (not an npz "
+                             f"archive); {_RESTART}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            missing = [k for k in _STATE if k not in f.files]
+            if missing:
+                raise InputFileError(f"checkpoint: {path} is not a PCG checkpoint (missing "
+                                     f"arrays {', '.join(missing)}); {_RESTART}")
+            return {k: f[k] for k in _STATE}
+    except InputFileError:
+        raise
+    # truncated or corrupt: BadZipFile (no central directory, bad CRC), EOFError, ValueError
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputFileError(f"checkpoint: {path} is damaged ({exc}); {_RESTART}") from exc
+
+
+def _check_state(path: Path, state: dict, b: np.ndarray):
+    """InputFileError if the arrays of a checkpoint of b do not fit b."""
+    def bad(what):
+        return InputFileError(f"checkpoint: {path} is damaged ({what}); {_RESTART}")
+    for k in ("x", "r", "d"):
+        v = state[k]
+        if v.shape != b.shape or v.dtype != np.float64:
+            raise bad(f"'{k}' is {v.dtype} of shape {v.shape}, expected float64 of shape "
+                      f"{b.shape} like the right-hand side")
+    for k in ("delta", "iteration", "converged"):
+        v = state[k]
+        if v.shape != () or v.dtype.kind not in "biuf":
+            raise bad(f"'{k}' is {v.dtype} of shape {v.shape}, expected a number")
+    shapes = [state[k].shape for k in ("h_iter", "h_res", "h_time")]
+    if any(len(s) != 1 for s in shapes) or len(set(shapes)) != 1:
+        raise bad("the history arrays h_iter, h_res, h_time are not 1-d of one length")
 
 
 def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=None,
@@ -71,16 +120,17 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
     ckpt = Path(checkpoint) if checkpoint else None
     start, history, t_offset = 0, [], 0.0
     if ckpt is not None and ckpt.is_file():
-        with np.load(ckpt) as f:
-            if str(f["fingerprint"]) != fp:
-                raise ValueError(f"checkpoint: {ckpt} belongs to another problem (its "
-                                 "right-hand side differs); delete it or choose another path")
-            x, r, d, delta = f["x"], f["r"], f["d"], float(f["delta"])
-            start = int(f["iteration"])
-            history = [dict(iteration=int(i), residual=float(e), time=float(t))
-                       for i, e, t in zip(f["h_iter"], f["h_res"], f["h_time"])]
-            t_offset = history[-1]["time"] if history else 0.0
-            done = bool(f["converged"])
+        f = _load(ckpt)
+        if str(f["fingerprint"]) != fp:
+            raise ValueError(f"checkpoint: {ckpt} belongs to another problem (its "
+                             "right-hand side differs); delete it or choose another path")
+        _check_state(ckpt, f, b)
+        x, r, d, delta = f["x"], f["r"], f["d"], float(f["delta"])
+        start = int(f["iteration"])
+        history = [dict(iteration=int(i), residual=float(e), time=float(t))
+                   for i, e, t in zip(f["h_iter"], f["h_res"], f["h_time"])]
+        t_offset = history[-1]["time"] if history else 0.0
+        done = bool(f["converged"])
         if done or start >= maxiter:
             err = history[-1]["residual"] if history else np.linalg.norm(r) / bnorm
             return PCGResult(x, bool(err < tol), start, history, start)

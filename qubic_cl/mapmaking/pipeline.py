@@ -57,7 +57,7 @@ from .preconditioner import BlockPreconditioner, block_diagonal
 from .problem import PixelSet, QubicBlock, SpectralImagingProblem
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 
-__all__ = ["Reconstruction", "System", "build_system", "reconstruct"]
+__all__ = ["Reconstruction", "System", "build_system", "estimate_memory", "reconstruct"]
 
 
 @dataclass
@@ -115,6 +115,19 @@ def _check_inputs(cfg, pointing, tods):
         raise ValueError(f"tod: no data for band(s) {sorted(missing)}")
 
 
+def _check_truth(cfg, true_maps):
+    if true_maps is None:
+        return
+    shape = (cfg.bands.nrec, 3, 12 * cfg.nside ** 2)
+    for band in cfg.bands.bands:
+        if band not in true_maps:
+            raise ValueError(f"true_maps: no maps for band {band}")
+        got = np.shape(true_maps[band])
+        if got != shape:
+            raise ValueError(f"true_maps {band}: shape {got} does not match (bands.nrec, 3, "
+                             f"12 nside²) = {shape}")
+
+
 @dataclass
 class System:
     """The assembled map-making system: ``problem`` (A, pixels), ``b``, preconditioner
@@ -170,6 +183,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     checks happen here, before any kernel runs."""
     cfg.validate()
     _check_inputs(cfg, pointing, tods)
+    _check_truth(cfg, true_maps)
     m = cfg.mapmaking
     if m.estimator in ("generic", "fixed-outside") and true_maps is None:
         raise ValueError(f"mapmaking.estimator = {m.estimator!r} needs the true band maps "
@@ -296,6 +310,29 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     timings["preconditioner"] = time.perf_counter() - t
 
     return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings)
+
+
+def estimate_memory(cfg, nsamp: int) -> dict:
+    """Memory [bytes] a reconstruction of ``cfg`` with ``nsamp`` samples needs, by part,
+    before allocating anything (the TOD stay on the device; the PCG vectors, external
+    data and preconditioner blocks live on the host in float64)."""
+    from ..device import get_device, samples_per_item
+    item = np.dtype(cfg.precision).itemsize
+    per_item = samples_per_item(cfg.precision)
+    nsamp_pad = -(-nsamp // per_item) * per_item
+    nbands, ndet = len(cfg.bands.bands), cfg.instrument.ndet
+    npix = 12 * cfg.nside ** 2
+    nmaps = cfg.bands.nrec * nbands
+    nsub_out = cfg.mapmaking.nsub_out or cfg.bands.nsub
+    nmap_acq = nsub_out if cfg.mapmaking.convolution == "operator" else cfg.bands.nrec
+    cu = get_device().compute_units
+    return {
+        "TOD on the device (data, model, N⁻¹ d)": nbands * 3 * ndet * nsamp_pad * item,
+        "TOD on the host (float64)": nbands * ndet * nsamp * 8,
+        "Hᵀ partial maps on the device": nbands * cu * nmap_acq * npix * 4 * 8,
+        "PCG vectors, external data (host, float64)": 14 * nmaps * 3 * npix * 8,
+        "preconditioner blocks (host, float64)": nmaps * npix * 15 * 8,
+    }
 
 
 def _sed(cfg):

@@ -21,13 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import io
+from .. import io, provenance
 from ..device import get_device
 from ..pointing import Pointing
 from ..pointing_io import load_pointing, save_pointing
 from .run import Simulation
 
 __all__ = ["SimulationData", "output_files", "write_simulation", "load_simulation"]
+
+
+#: the files of a simulation product (glob patterns), and the folders derived from it that
+#: a replacement (``--force``) removes with it
+PRODUCT_FILES = ("config.toml", "pointing.h5", "tod.h5", "summary.json", "submaps_*.fits",
+                 "true_maps_*.fits", "coverage_*.fits")
+DERIVED_FOLDERS = ("reconstruction", "spectra")
 
 
 def output_files(cfg, out) -> list:
@@ -47,7 +54,7 @@ def write_simulation(sim: Simulation, out) -> list:
     out = Path(out)
     cfg = sim.config
     written = [io.save_text(out / "config.toml", cfg.to_toml()),
-               save_pointing(out / "pointing.h5", sim.pointing)]
+               save_pointing(out / "pointing.h5", sim.pointing, provenance.record(cfg))]
     tod = {}
     for b, r in sim.bands.items():
         sb, inst = r.subbands, r.instrument
@@ -55,7 +62,7 @@ def write_simulation(sim: Simulation, out) -> list:
                       nu=sb.nu, dnu=sb.dnu, nu_rec=sb.nu_rec,
                       attrs=dict(band=b, nsub=sb.nsub, nrec=sb.nrec, rule=sb.rule,
                                  kmax=inst.kmax, fraction=inst.fraction, nside=cfg.nside,
-                                 period=sim.pointing.period))
+                                 period=sim.pointing.period, **provenance.record(cfg)))
     written.append(io.save_tod(out / "tod.h5", tod))
     for b, r in sim.bands.items():
         sb = r.subbands
@@ -81,20 +88,67 @@ class SimulationData:
     pointing : Pointing; tods : {band: (tod (ndet, nsamp) [W], sigma (ndet,) [W])};
     true_maps : {band: (nrec, 3, npix) [µK_CMB]}, or None when a band has none (data
     from elsewhere); attrs : {band: the TOD file's attributes (nsub, nrec, rule, kmax,
-    fraction, nside, period)}.
+    fraction, nside, period, the provenance record) and ``detector_index``}; source : the
+    folder read.
     """
 
     pointing: Pointing
     tods: dict
     true_maps: dict | None
     attrs: dict
+    source: str = ""
+
+    def check_config(self, cfg) -> None:
+        """ProvenanceError, naming both values, when ``cfg`` does not describe these data:
+        nside, instrument (kmax, fraction, ndet, the first ndet detectors), the simulated
+        sub-bands (bands.nsub, bands.rule), bands.nrec when the true maps are used, and,
+        when the bandpass correction models them, the foreground parameters of the sky."""
+        source = Path(self.source or ".") / "tod.h5"
+        for band, a in self.attrs.items():
+            tod = np.asarray(self.tods[band][0])
+            found = {"nside": a.get("nside"), "instrument.kmax": a.get("kmax"),
+                     "instrument.fraction": a.get("fraction"), "bands.nsub": a.get("nsub"),
+                     "bands.rule": a.get("rule"), "instrument.ndet": tod.shape[0]}
+            expected = {"nside": cfg.nside, "instrument.kmax": cfg.instrument.kmax,
+                        "instrument.fraction": cfg.instrument.fraction,
+                        "bands.nsub": cfg.bands.nsub, "bands.rule": cfg.bands.rule,
+                        "instrument.ndet": cfg.instrument.ndet}
+            if "detector_index" in a:
+                found["detectors"] = a["detector_index"]
+                expected["detectors"] = np.arange(cfg.instrument.ndet)
+            if self.true_maps is not None:
+                found["bands.nrec"] = self.true_maps[band].shape[0]
+                expected["bands.nrec"] = cfg.bands.nrec
+            theirs = provenance.recorded_config(a)
+            m = cfg.mapmaking
+            if theirs is not None and m.bandpass_correction and (cfg.sky.dust or
+                                                                 cfg.sky.synchrotron):
+                sky = theirs.get("sky", {})
+                for k in _FOREGROUND_KEYS:
+                    if k in sky:
+                        found[f"sky.{k}"] = sky[k]
+                        expected[f"sky.{k}"] = getattr(cfg.sky, k)
+            provenance.check(expected, {k: v for k, v in found.items() if v is not None},
+                             f"{source} (band {band})", _HINTS)
+
+
+_HINTS = {"bands.nsub": "bands.nsub and bands.rule describe the simulated data: set "
+                        "mapmaking.nsub_out / rule_out for another reconstruction model",
+          "bands.rule": "bands.nsub and bands.rule describe the simulated data: set "
+                        "mapmaking.nsub_out / rule_out for another reconstruction model",
+          "bands.nrec": "the true maps of the data are for their own nrec: simulate again "
+                        "with this nrec"}
+
+#: the sky parameters the bandpass correction's foreground model depends on
+_FOREGROUND_KEYS = ("dust", "A_d", "alpha_d", "beta_d", "T_d", "beta_d_std", "seed_beta",
+                    "dust_template", "seed_dust", "synchrotron", "A_s", "alpha_s", "beta_s",
+                    "seed_sync", "smoothing")
 
 
 def load_simulation(folder, bands=None) -> SimulationData:
     """Read ``tod.h5``, ``pointing.h5`` and, when every band has one,
     ``true_maps_<band>.fits`` from a folder written by :func:`write_simulation` (or any
     folder holding the first two). ``bands``: the bands [GHz] to read (default all)."""
-    import healpy as hp
     folder = Path(folder)
     for name in ("tod.h5", "pointing.h5"):
         if not (folder / name).is_file():
@@ -105,16 +159,16 @@ def load_simulation(folder, bands=None) -> SimulationData:
     if bands is None:
         bands = sorted(data)
     tods = {b: (d["tod"], d["sigma"]) for b, d in data.items() if b in bands}
-    attrs = {b: d["attrs"] for b, d in data.items() if b in bands}
+    attrs = {b: {**d["attrs"], "detector_index": d["detector_index"]}
+             for b, d in data.items() if b in bands}
     true = {}
     for b in bands:
         f = folder / f"true_maps_{b}.fits"
         if not f.is_file():
             true = None
             break
-        m = np.array(hp.read_map(f, field=None, dtype=np.float64))
-        true[b] = m.reshape(-1, 3, m.shape[-1])
-    return SimulationData(pointing, tods, true, attrs)
+        true[b] = io.read_iqu_maps(f)
+    return SimulationData(pointing, tods, true, attrs, str(folder))
 
 
 def _jsonable(v):

@@ -23,6 +23,7 @@ from ._gaussian import default_lmax, synfast
 from .seds import BETA_D, BETA_S, NU0_DUST, NU0_SYNC, T_D, dust_sed, sync_sed
 
 __all__ = ["power_law_cls", "dust_template", "sync_template", "beta_map", "read_template",
+           "check_template",
            "dust_maps", "sync_maps", "REFERENCE_FOREGROUND_FACTOR"]
 
 ELL0 = 80
@@ -113,6 +114,31 @@ def read_template(path, nside: int | None = None) -> np.ndarray:
     if not np.all(np.isfinite(maps)) or np.any(maps == hp.UNSEEN):
         raise ValueError(f"{path}: UNSEEN or non-finite pixels; templates must be full-sky")
     return maps
+
+
+def check_template(path, nside: int) -> None:
+    """Check, from its FITS header only, that ``path`` can be read by
+    :func:`read_template` at ``nside`` (a HEALPix binary table with at least three
+    fields, galactic or no COORDSYS, the right NSIDE); ValueError naming the file."""
+    from astropy.io import fits
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"foreground template not found: {path}")
+    try:
+        with fits.open(path, memmap=True) as hdul:
+            if len(hdul) < 2:
+                raise ValueError(f"{path}: no HEALPix binary table")
+            h = hdul[1].header
+    except OSError as exc:
+        raise ValueError(f"{path}: not a readable FITS file ({exc})") from None
+    if int(h.get("TFIELDS", 0)) < 3:
+        raise ValueError(f"{path}: a template needs three fields (I, Q, U)")
+    coord = str(h.get("COORDSYS", "G"))
+    if not coord.upper().startswith("G"):
+        raise ValueError(f"{path}: COORDSYS = {coord!r}, templates must be galactic")
+    if h.get("NSIDE") is not None and int(h["NSIDE"]) != nside:
+        raise ValueError(f"{path}: nside {h['NSIDE']}, expected {nside} "
+                         "(regrade it with healpy.ud_grade first)")
 
 
 def _scale(sed, template):

@@ -43,6 +43,13 @@ def test_chain_writes_every_output(forecast):
     rows = [ln.split(" | ")[0] for ln in report.splitlines()
             if ln.startswith("| ") and "---" not in ln]
     assert rows[1:] == ["| 1", "| 4"]
+    assert "## Warnings" in report and "- case 1: " in report and "- case 4: " in report
+    for c in (1, 4):
+        fit = json.loads((out / f"case{c}" / "fit.json").read_text())
+        assert isinstance(fit["warnings"], list)
+        assert all(isinstance(w, str) for w in fit["warnings"])
+        assert fit["ndof"] == fit["ndata"] - len(fit["free"]) and fit["chi2_best"] >= 0
+        assert "chi2_fiducial" in fit and set(fit["best_fit"]) == set(fit["free"])
     summary = json.loads((out / "forecast.json").read_text())
     assert set(summary["cases"]) == {"1", "4"} and summary["ordering"] is None
 

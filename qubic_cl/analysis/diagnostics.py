@@ -1,0 +1,137 @@
+"""Sanity checks of a fitted posterior: pure functions of the chain, χ² and autocorrelation
+times, each returning a list of human-readable warnings (empty when all is well).
+
+Used by ``forecast._fit_case`` (``fit.json`` key ``"warnings"``, the log and ``report.md``).
+The rules and their thresholds:
+
+* **Prior edge** (:func:`prior_edge_warnings`), parameters with a uniform prior
+  [min, max] only: warn when more than 2.5 % of the posterior mass lies within a margin
+  δ of an edge, i.e. the 2.5 % quantile is below min + δ or the 97.5 % quantile above
+  max − δ, with δ = min(2 % of max − min, 0.1 σ_post). The cap at a tenth of the
+  posterior's own standard deviation keeps a narrow posterior that is merely close to an
+  edge (A_d = 0.10 ± 0.01 in [0, 10]) from warning, while a posterior cut by the edge
+  (half-Gaussian: 8 % of its mass within 0.1 σ of the edge) or pushed into it (likelihood
+  peak beyond the edge) does. A posterior that fills its prior box evenly (an
+  unconstrained parameter) has 2 % of its mass within 2 % of the width: at the threshold,
+  not reliably flagged.
+* **Goodness of fit** (:func:`chi2_warnings`): χ² at the best-fitting sample against
+  ndof = ndata − nfree; warn when |χ² − ndof| > 5 √(2 ndof), five standard deviations of
+  the χ² distribution in its Gaussian approximation (for ndof = 30: outside
+  [0, 68.7]; its tail is heavier than Gaussian at small ndof, so the false-alarm rate
+  there exceeds the Gaussian 6e-7). Too large: the model misses the data or the
+  covariance is underestimated; too small: the covariance is overestimated.
+* **Chain length** (:func:`chain_length_warnings`): warn when the kept steps are fewer than
+  50 times the largest integrated autocorrelation time (emcee's advice for a reliable τ
+  and posterior), and when any τ is not finite (a chain that does not move).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["CHI2_NSIGMA", "EDGE_MARGIN", "EDGE_QUANTILE", "MIN_STEPS_OVER_TAU", "best_sample",
+           "chain_length_warnings", "chi2_warnings", "prior_edge_warnings", "steps_over_tau"]
+
+#: posterior mass beyond which an edge is "noticeably" populated (the 2.5 / 97.5 % quantiles)
+EDGE_QUANTILE = 0.025
+#: margin near a prior edge, as a fraction of the prior width (capped at 0.1 σ_post)
+EDGE_MARGIN = 0.02
+#: standard deviations of the χ² distribution, √(2 ndof), tolerated around ndof
+CHI2_NSIGMA = 5.0
+#: emcee's advised minimum chain length in autocorrelation times
+MIN_STEPS_OVER_TAU = 50.0
+
+
+def prior_edge_warnings(flat_chain, names, lo, hi, uniform=None,
+                        quantile: float = EDGE_QUANTILE, margin: float = EDGE_MARGIN,
+                        sigma_cap: float = 0.1) -> list[str]:
+    """Warnings for posteriors piled up against a uniform prior's edge.
+
+    flat_chain : (nsamples, nfree) posterior samples (any unit, that of the parameters);
+    names : (nfree,) parameter names; lo, hi : (nfree,) prior bounds; uniform : (nfree,)
+    bool, True for the parameters to check (those with a uniform prior; default all).
+    A parameter warns at its lower edge when its ``quantile`` quantile is below
+    lo + δ, at its upper edge when its 1 − ``quantile`` quantile is above hi − δ, with
+    δ = min(``margin`` (hi − lo), ``sigma_cap`` σ) and σ the sample standard deviation.
+    Parameters with non-finite bounds are skipped.
+    """
+    x = np.asarray(flat_chain, float)
+    x = x.reshape(-1, 1) if x.ndim == 1 else x
+    lo, hi = np.broadcast_to(lo, x.shape[1:]), np.broadcast_to(hi, x.shape[1:])
+    check = np.ones(x.shape[1], bool) if uniform is None else np.asarray(uniform, bool)
+    q_lo, q_hi = np.quantile(x, [quantile, 1 - quantile], axis=0)
+    sigma = x.std(axis=0)
+    out = []
+    for k, name in enumerate(names):
+        if not (check[k] and math.isfinite(lo[k]) and math.isfinite(hi[k])):
+            continue
+        width = hi[k] - lo[k]
+        delta = min(margin * width, sigma_cap * sigma[k])
+        for edge, bound, q, p, near in (
+                ("lower", lo[k], q_lo[k], quantile, q_lo[k] - lo[k] < delta),
+                ("upper", hi[k], q_hi[k], 1 - quantile, hi[k] - q_hi[k] < delta)):
+            if near:
+                out.append(f"{name}: the posterior piles up at its {edge} prior edge {bound:g} "
+                           f"({100 * p:g} % quantile {q:.4g}, within δ = {delta:.3g} = "
+                           f"min({100 * margin:g} % of the width {width:g}, {sigma_cap:g} σ)"
+                           f"): the prior, not the data, bounds {name}")
+    return out
+
+
+def best_sample(chain, log_prob) -> np.ndarray:
+    """(nfree,) the sample of maximum log-posterior: chain (nsteps, nwalkers, nfree) or
+    (nsamples, nfree), log_prob of the same leading shape."""
+    chain, log_prob = np.asarray(chain, float), np.asarray(log_prob, float)
+    flat = chain.reshape(-1, chain.shape[-1])
+    return flat[np.nanargmax(log_prob.ravel())]
+
+
+def chi2_warnings(chi2: float, ndata: int, nfree: int,
+                  nsigma: float = CHI2_NSIGMA) -> list[str]:
+    """Warning when χ² (at the best fit) is far from ndof = ndata − nfree.
+
+    Warns when |χ² − ndof| > ``nsigma`` √(2 ndof) (the χ² distribution's mean ndof and
+    variance 2 ndof), or when ndof ≤ 0 (no test possible) or χ² is not finite.
+    """
+    ndof = int(ndata) - int(nfree)
+    if ndof <= 0:
+        return [f"χ² not tested: ndof = ndata − nfree = {ndata} − {nfree} = {ndof} ≤ 0"]
+    if not math.isfinite(chi2):
+        return [f"χ² at the best fit is not finite ({chi2}) for ndof = {ndof}"]
+    tol = nsigma * math.sqrt(2 * ndof)
+    if abs(chi2 - ndof) <= tol:
+        return []
+    why = ("the model misses the data or the covariance is underestimated" if chi2 > ndof
+           else "the covariance is overestimated")
+    return [f"χ² = {chi2:.4g} at the best fit for ndof = {ndof} (χ²/ndof = {chi2 / ndof:.3g}),"
+            f" {abs(chi2 - ndof) / math.sqrt(2 * ndof):.1f} σ from ndof (tolerance "
+            f"{nsigma:g} √(2 ndof) = {tol:.3g}): {why}"]
+
+
+def steps_over_tau(nkept: int, autocorr_time) -> float:
+    """Kept steps per largest finite autocorrelation time (nan when none is finite)."""
+    tau = np.asarray(autocorr_time, float)
+    tau = tau[np.isfinite(tau)]
+    return float(nkept / tau.max()) if tau.size else math.nan
+
+
+def chain_length_warnings(autocorr_time, nkept: int, names,
+                          min_ratio: float = MIN_STEPS_OVER_TAU) -> list[str]:
+    """Warnings for a chain too short for its autocorrelation.
+
+    autocorr_time : (nfree,) integrated autocorrelation times τ in steps (emcee,
+    ``quiet=True``); nkept : steps kept after burn-in, in the same steps; names : (nfree,).
+    Warns for each non-finite τ, and when nkept / max τ < ``min_ratio``.
+    """
+    tau = np.asarray(autocorr_time, float)
+    out = [f"{n}: the autocorrelation time is not finite ({t}): its chain does not move "
+           f"(stuck walkers)"
+           for n, t in zip(names, tau) if not math.isfinite(t)]
+    ratio = steps_over_tau(nkept, tau)
+    if ratio < min_ratio:
+        k = int(np.nanargmax(tau))
+        out.append(f"the chain is only {ratio:.0f} autocorrelation times long ({nkept} kept "
+                   f"steps, τ({names[k]}) = {tau[k]:.3g} steps; emcee advises ≥ "
+                   f"{min_ratio:g}): raise analysis.nsteps")
+    return out

@@ -1,0 +1,140 @@
+"""Output folders owned by one run at a time.
+
+* :func:`output_folder` makes sure a folder can be created and written before any work
+  starts, with a message naming the folder (and the option that set it).
+* :func:`claim` takes the folder's lock file ``.qubic_cl.lock`` for the duration of a
+  command: a second run into the same folder is refused, naming the process that holds
+  it; a lock left by a killed run (its process gone) is taken over.
+* :func:`replace` removes what an earlier product left in a folder (the files and
+  sub-folders it lists and the ``.*.part`` debris of interrupted atomic writes), so a
+  ``--force`` run leaves nothing stale beside the new product.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["LOCK_NAME", "FolderBusyError", "output_folder", "claim", "holder", "replace",
+           "debris"]
+
+LOCK_NAME = ".qubic_cl.lock"
+
+
+class FolderBusyError(OSError):
+    """Another qubic-cl run is writing into the folder."""
+
+
+def output_folder(path, what: str = "output folder") -> Path:
+    """Create ``path`` if needed and check it is a writable folder; OSError naming it
+    (and ``what``, e.g. "--recout") otherwise."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"{what} {path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PermissionError(f"{what} {path}: cannot be created ({exc.strerror})") from None
+    probe = path / f".qubic_cl_probe.{os.getpid()}"
+    try:
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise PermissionError(f"{what} {path}: not writable ({exc.strerror})") from None
+    return path
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def holder(folder) -> dict | None:
+    """The record of the live run holding ``folder`` ({pid, host, since, command}), or
+    None when the folder is free (no lock, or one left by a process that is gone)."""
+    lock = Path(folder) / LOCK_NAME
+    try:
+        rec = json.loads(lock.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        rec = {}
+    pid, host = rec.get("pid"), rec.get("host")
+    if isinstance(pid, int) and host == socket.gethostname() and not _alive(pid):
+        return None
+    return rec
+
+
+@contextmanager
+def claim(folder, command: str = "qubic-cl", log=print):
+    """Hold ``folder``'s lock while the block runs (the folder is created if needed).
+
+    FolderBusyError if a live run holds it. A lock of this very process is shared (a
+    ``run`` reconstructing into its own simulation folder)."""
+    folder = output_folder(folder)
+    lock = folder / LOCK_NAME
+    record = {"pid": os.getpid(), "host": socket.gethostname(),
+              "since": time.strftime("%Y-%m-%d %H:%M:%S"), "command": command}
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            rec = holder(folder)
+            if rec is None:
+                log(f"note: removing the lock {lock} left by an interrupted run")
+                lock.unlink(missing_ok=True)
+                continue
+            if rec.get("pid") == os.getpid() and rec.get("host") == record["host"]:
+                yield folder
+                return
+            raise FolderBusyError(
+                f"{folder} is in use by another run ({rec.get('command', '?')}, pid "
+                f"{rec.get('pid', '?')} on {rec.get('host', '?')}, since "
+                f"{rec.get('since', '?')}); wait for it to end, or delete {lock} if no run "
+                "is active") from None
+        with os.fdopen(fd, "w") as f:
+            json.dump(record, f)
+        break
+    else:                                            # pragma: no cover - a race lost twice
+        raise FolderBusyError(f"{folder}: could not take the lock {lock}")
+    try:
+        yield folder
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def debris(folder) -> list:
+    """The ``.*.part`` files interrupted atomic writes left in ``folder`` (recursively)."""
+    folder = Path(folder)
+    return sorted(folder.rglob(".*.part")) if folder.is_dir() else []
+
+
+def replace(folder, files=(), folders=()) -> list:
+    """Remove, inside ``folder``, the listed ``files`` (names or glob patterns) and
+    ``folders``, and every ``.*.part`` debris; returns what was removed. Nothing else in
+    the folder is touched."""
+    folder = Path(folder)
+    removed = []
+    for pattern in files:
+        for p in sorted(folder.glob(pattern)):
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+                removed.append(p)
+    for name in folders:
+        p = folder / name
+        if p.is_dir():
+            shutil.rmtree(p)
+            removed.append(p)
+    for p in debris(folder):
+        p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
