@@ -1,0 +1,265 @@
+"""Bad inputs across the CLI and the API, table-driven: each is refused with exit status 2
+(or the API's exception), a message naming the parameter or the file, no traceback, and
+nothing written or changed on disk."""
+import json
+import os
+import shutil
+import socket
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from qubic_cl.cli import main
+from qubic_cl.config import SimulationConfig
+
+pytestmark = pytest.mark.slow
+
+SMALL = ["--set", "nside=32", "--set", "pointing.npointings=60", "--set", "bands.nsub=2",
+         "--set", "instrument.ndet=40", "--set", "mapmaking.tol=1e-4", "--quiet"]
+
+
+def _snapshot(root: Path) -> dict:
+    """{relative path: (size, mtime_ns)} of every file under ``root``."""
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A small simulation with its reconstruction, a spectra-less copy, damaged files."""
+    root = tmp_path_factory.mktemp("bad_inputs")
+    sim = root / "sim"
+    assert main(["run", "--out", str(sim)] + SMALL) == 0
+    (root / "text.txt").write_text("not a qubic_cl file\n")
+    damaged = root / "damaged"
+    damaged.mkdir()
+    shutil.copy(sim / "pointing.h5", damaged / "pointing.h5")
+    data = (sim / "tod.h5").read_bytes()
+    (damaged / "tod.h5").write_bytes(data[: len(data) // 2])
+    nosigma = root / "nosigma"
+    nosigma.mkdir()
+    shutil.copy(sim / "pointing.h5", nosigma / "pointing.h5")
+    shutil.copy(sim / "tod.h5", nosigma / "tod.h5")
+    with h5py.File(nosigma / "tod.h5", "a") as f:
+        for band in f:
+            del f[band]["sigma"]
+    badckpt = root / "badckpt"
+    badckpt.mkdir()
+    (badckpt / "pcg_state.npz").write_bytes(b"PK\x03\x04 cut short")
+    busy = root / "busy"
+    busy.mkdir()
+    (busy / ".qubic_cl.lock").write_text(json.dumps(
+        {"pid": 1, "host": socket.gethostname(), "since": "now",
+         "command": "qubic-cl simulate"}))
+    return root
+
+
+def W(name):
+    return lambda root: str(root / name)
+
+
+# (id, argv (strings or callables of the world's root), text in the error, folders that
+#  must stay unchanged or absent)
+CLI_CASES = [
+    ("nside", ["simulate", "--set", "nside=100"], "nside", []),
+    ("fraction", ["simulate", "--set", "instrument.fraction=1.5"], "instrument.fraction", []),
+    ("kmax", ["simulate", "--set", "instrument.kmax=-1"], "instrument.kmax", []),
+    ("ndet", ["simulate", "--set", "instrument.ndet=0"], "instrument.ndet", []),
+    ("band", ["simulate", "--set", "bands.bands=[90]"], "bands.bands", []),
+    ("band-type", ["simulate", "--set", 'bands.bands=[150, "220"]'], "bands.bands[1]", []),
+    ("nsub-nrec", ["simulate", "--set", "bands.nsub=3", "--set", "bands.nrec=2"],
+     "bands.nsub", []),
+    ("rule", ["simulate", "--set", "bands.rule=simpson"], "bands.rule", []),
+    ("strategy", ["simulate", "--set", "pointing.strategy=spiral"], "pointing.strategy", []),
+    ("pointing-seed", ["simulate", "--set", "pointing.seed=-1"], "pointing.seed", []),
+    ("noise-seed", ["simulate", "--set", "noise.seed=-5"], "noise.seed", []),
+    ("cmb-seed", ["simulate", "--set", "sky.seed_cmb=-5"], "sky.seed_cmb", []),
+    ("seed-too-big", ["simulate", "--set", "sky.seed_dust=4294967296"], "sky.seed_dust", []),
+    ("date", ["simulate", "--set", "pointing.date_obs=garbage"], "pointing.date_obs", []),
+    ("center-type", ["simulate", "--set", 'pointing.center=["a", 1]'], "pointing.center[0]",
+     []),
+    ("npointings", ["simulate", "--set", "pointing.npointings=0"], "pointing.npointings", []),
+    ("period", ["simulate", "--set", "pointing.period=0"], "pointing.period", []),
+    ("nep", ["simulate", "--set", "noise.detector_nep=-1.0"], "noise.detector_nep", []),
+    ("fknee-type", ["simulate", "--set", "noise.fknee=high"], "noise.fknee", []),
+    ("T_d", ["simulate", "--set", "sky.T_d=0"], "sky.T_d", []),
+    ("template-missing", ["simulate", "--set", "sky.dust_template=/nonexistent/d.fits"],
+     "sky.dust_template", []),
+    ("template-not-fits", ["simulate", "--set", lambda r: f"sky.dust_template={r}/text.txt"],
+     "text.txt", []),
+    ("pointing-file-missing", ["simulate", "--set", "pointing.strategy=file", "--set",
+                               "pointing.file=/nonexistent/p.h5"], "pointing.file", []),
+    ("pointing-file-foreign", ["simulate", "--set", "pointing.strategy=file", "--set",
+                               lambda r: f"pointing.file={r}/sim/tod.h5"], "tod.h5", ["sim"]),
+    ("estimator", ["simulate", "--set", "mapmaking.estimator=magic"], "mapmaking.estimator",
+     []),
+    ("renamed-key", ["simulate", "--set", "mapmaking.external=none"],
+     "renamed mapmaking.estimator", []),
+    ("tol", ["simulate", "--set", "mapmaking.tol=0"], "mapmaking.tol", []),
+    ("nwalkers", ["simulate", "--set", "analysis.nwalkers=2"], "analysis.nwalkers", []),
+    ("precision", ["simulate", "--set", "precision=float16"], "precision", []),
+    ("unknown-key", ["simulate", "--set", "colour=blue"], "unknown top-level", []),
+    ("set-syntax", ["simulate", "--set", "nside"], "expected key=value", []),
+    ("config-missing", ["simulate", "/nonexistent/c.toml"], "not found", []),
+    ("config-not-toml", ["simulate", W("text.txt")], "not valid TOML", []),
+    ("memory", ["simulate", "--set", "pointing.npointings=100000000"], "memory", []),
+    ("out-is-a-file", ["simulate", "--out", W("text.txt")], "text.txt", []),
+    ("simulate-over-simulation", ["simulate", "--out", W("sim")], "--force", ["sim"]),
+    ("run-over-simulation", ["run", "--out", W("sim")], "qubic-cl reconstruct", ["sim"]),
+    ("folder-in-use", ["simulate", "--out", W("busy")], "in use by another run", ["busy"]),
+    ("rec-fraction", ["reconstruct", "--out", W("sim"), "--set", "instrument.fraction=0.5"],
+     "instrument.fraction = 0.5 here, 0.99", ["sim"]),
+    ("rec-nside", ["reconstruct", "--out", W("sim"), "--set", "nside=64"], "nside = 64 here",
+     ["sim"]),
+    ("rec-nrec", ["reconstruct", "--out", W("sim"), "--set", "bands.nrec=2"],
+     "bands.nrec = 2 here, 1", ["sim"]),
+    ("rec-nsub", ["reconstruct", "--out", W("sim"), "--set", "bands.nsub=4"],
+     "mapmaking.nsub_out", ["sim"]),
+    ("rec-dust", ["reconstruct", "--out", W("sim"), "--set", "sky.A_d=3.0"],
+     "sky.A_d = 3.0 here, 4.4", ["sim"]),
+    ("rec-ndet", ["reconstruct", "--out", W("sim"), "--set", "instrument.ndet=16"],
+     "instrument.ndet = 16 here, 40", ["sim"]),
+    ("rec-no-input", ["reconstruct", "--input", "/nonexistent/in"], "tod.h5 not found", []),
+    ("rec-truncated-tod", ["reconstruct", "--input", W("damaged"), "--recout", W("rec_d")],
+     "damaged/tod.h5", ["damaged", "rec_d"]),
+    ("rec-tod-without-sigma", ["reconstruct", "--input", W("nosigma"), "--recout",
+                               W("rec_n")], "missing dataset 'sigma'", ["nosigma", "rec_n"]),
+    ("rec-recout-is-a-file", ["reconstruct", "--out", W("sim"), "--recout", W("text.txt")],
+     "--recout", ["sim"]),
+    ("rec-over-reconstruction", ["reconstruct", "--out", W("sim")], "--force", ["sim"]),
+    ("rec-damaged-checkpoint", ["reconstruct", "--out", W("sim"), "--recout", W("badckpt")],
+     "delete it", ["sim", "badckpt"]),
+    ("spectra-no-reconstruction", ["spectra", "--out", "/nonexistent/x"],
+     "run qubic-cl reconstruct first", []),
+    ("spectra-aposize", ["spectra", "--out", W("sim"), "--aposize", "-1"], "--aposize",
+     ["sim"]),
+    ("fit-case", ["fit", "--out", W("fc"), "--case", "7"], "case", ["fc"]),
+    ("noise-nrec", ["noise", "--out", W("fc"), "--nrec", "9"], "nrec", ["fc"]),
+    ("small-and-config", ["forecast", W("text.txt"), "--small"], "not both", []),
+]
+
+
+@pytest.mark.parametrize("argv, match, keep", [c[1:] for c in CLI_CASES],
+                         ids=[c[0] for c in CLI_CASES])
+def test_cli_refuses(world, capsys, argv, match, keep):
+    argv = [a(world) if callable(a) else a for a in argv]
+    if argv[0] in ("simulate", "run") and "--out" not in argv:
+        argv += ["--out", str(world / "fresh")]
+    before = {k: _snapshot(world / k) for k in keep + ["fresh"]}
+    try:
+        rc = main(argv[:1] + SMALL + argv[1:])
+    except SystemExit as exc:                 # argparse's own refusals (e.g. --aposize)
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert match in err, err
+    assert "Traceback" not in err
+    for k, snap in before.items():
+        assert _snapshot(world / k) == snap, f"{k} changed"
+    assert not (world / "fresh").exists()
+    assert not list(world.rglob(".qubic_cl.lock")) or (world / "busy").exists()
+
+
+def test_api_refuses_true_maps_of_another_nrec(world):
+    """reconstruct() checks the true maps' shape against bands.nrec before any kernel."""
+    from qubic_cl.mapmaking.pipeline import reconstruct
+    from qubic_cl.simulation import load_simulation
+    cfg = SimulationConfig.load(world / "sim" / "config.toml", ["bands.nrec=2", "bands.nsub=2"])
+    data = load_simulation(world / "sim")
+    with pytest.raises(ValueError, match=r"true_maps 150: shape \(1, 3, 12288\)"):
+        reconstruct(cfg, data.pointing, data.tods, data.true_maps, progress=False)
+
+
+def test_api_load_simulation_checks_its_config(world):
+    from qubic_cl.provenance import ProvenanceError
+    from qubic_cl.simulation import load_simulation
+    data = load_simulation(world / "sim")
+    cfg = SimulationConfig.load(world / "sim" / "config.toml")
+    data.check_config(cfg)                                  # its own configuration: fine
+    cfg.instrument.kmax = 4
+    with pytest.raises(ProvenanceError, match="instrument.kmax = 4 here, 8 in .*tod.h5"):
+        data.check_config(cfg)
+
+
+def test_force_replaces_the_whole_product(world, tmp_path):
+    """--force leaves nothing stale: a two-band simulation with its reconstruction,
+    re-simulated with one band, keeps no 220 GHz file and no old reconstruction."""
+    out = tmp_path / "d"
+    shutil.copytree(world / "sim", out)
+    (out / ".tod.h5.0123.part").write_bytes(b"debris of a killed write")
+    (out / "notes.txt").write_text("the user's own file")
+    assert main(["simulate", "--out", str(out), "--force", "--set", "bands.bands=[150]"]
+                + SMALL) == 0
+    names = {p.name for p in out.iterdir()}
+    assert not any("220" in n for n in names)
+    assert "reconstruction" not in names and ".tod.h5.0123.part" not in names
+    assert "notes.txt" in names and "tod.h5" in names
+    assert not (out / ".qubic_cl.lock").exists()
+
+
+def test_reconstruct_force_and_resume_messages(world, tmp_path, capsys):
+    out = tmp_path / "d"
+    shutil.copytree(world / "sim", out)
+    assert main(["reconstruct", "--out", str(out), "--force"] + SMALL) == 0
+    assert "removed" in capsys.readouterr().out
+    # a stale lock of a process that is gone is taken over, with a note
+    (out / "reconstruction" / ".qubic_cl.lock").write_text(json.dumps(
+        {"pid": 999999999, "host": socket.gethostname()}))
+    assert main(["reconstruct", "--out", str(out), "--force"] + SMALL) == 0
+    assert "left by an interrupted run" in capsys.readouterr().out
+
+
+def test_unwritable_output_folder(world):
+    """A folder that cannot be written (sysfs stands for a read-only mount) is refused
+    before any work, naming it."""
+    target = Path("/sys/kernel")
+    if not target.is_dir() or os.access(target, os.W_OK) and _writable(target):
+        pytest.skip("no read-only folder on this machine")
+    assert main(["reconstruct", "--out", str(world / "sim"), "--recout", str(target)]
+                + SMALL) == 2
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        (folder / ".probe").touch()
+    except OSError:
+        return False
+    (folder / ".probe").unlink()
+    return True
+
+
+def test_at_least_forty_cases():
+    assert len(CLI_CASES) + 2 >= 40
+    assert np.unique([c[0] for c in CLI_CASES]).size == len(CLI_CASES)
+
+
+def test_ctrl_c_stops_cleanly_and_resumes(world, tmp_path):
+    """SIGINT during the PCG: exit status 130, one line on stderr, the checkpoint kept and
+    no lock left; the same command then resumes from the checkpoint."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "d"
+    shutil.copytree(world / "sim", out, ignore=shutil.ignore_patterns("reconstruction"))
+    argv = [sys.executable, "-m", "qubic_cl.cli", "reconstruct", "--out", str(out),
+            "--set", "mapmaking.tol=1e-30", "--set", "mapmaking.maxiter=100000",
+            "--set", "mapmaking.checkpoint_every=1"] + SMALL
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ckpt = out / "reconstruction" / "pcg_state.npz"
+    t0 = time.time()
+    while not ckpt.exists() and time.time() - t0 < 120 and proc.poll() is None:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert len(err.strip().splitlines()) == 1 and "interrupted" in err
+    assert ckpt.exists() and not (out / "reconstruction" / ".qubic_cl.lock").exists()
+    res = subprocess.run(argv[:-1] + ["--set", "mapmaking.maxiter=3", "--quiet"],
+                         capture_output=True, text=True, timeout=120)
+    assert "resuming the PCG from its checkpoint" in res.stdout, res.stderr
