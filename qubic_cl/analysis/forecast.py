@@ -78,6 +78,8 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
                  converged=rec.converged)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
             f"{time.perf_counter() - t:.0f} s")
+    else:
+        log(f"  sky reconstruction {path.name}: already done, reused")
     return load_npz(path, hint=RECOMPUTE)
 
 
@@ -113,6 +115,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     if path.is_file():
         cached = load_npz(path, hint=RECOMPUTE)
         if str(cached.get("key")) == key:
+            log(f"  case {case.number}: spectra already computed, reused ({path})")
             return cached
         log(f"  case {case.number}: binning or map list changed, spectra recomputed")
     seen = noise["seenpix"]
