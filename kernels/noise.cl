@@ -7,20 +7,14 @@
  * y does not. ncorr = 0 is the white (diagonal) case. x and y are (ndet, nsamp_pad),
  * nsamp_pad a multiple of VW; x is never read in its padding. One work-item per
  * (detector, VW consecutive samples): vector loads in the interior, a scalar loop near
- * the edges. */
-__kernel void invn_band_toeplitz(__global const real *x, __global real *y,
-                                 __global const real *coef, __global const int *expo,
-                                 const int ncorr, const int nsamp, const int nsamp_pad)
+ * the edges.
+ * Batched form (invn_band_toeplitz_batch): x and y are (k, ndet, nsamp_pad), row
+ * r = c·ndet + d of column c uses detector d's coefficients; one work-item per (row, VW
+ * samples), each computing exactly what invn_band_toeplitz computes for that row. */
+inline void qcl_invn_block(const __global real *xd, __global real *yd,
+                           const __global real *c, const int e, const int t0,
+                           const int ncorr, const int nsamp)
 {
-    const size_t gid = get_global_id(0);
-    const size_t nblk = (size_t)(nsamp_pad / VW);
-    const size_t d = gid / nblk;
-    const int t0 = (int)(gid % nblk) * VW;
-    const __global real *xd = x + d * (size_t)nsamp_pad;
-    const __global real *c = coef + d * (size_t)(ncorr + 1);
-    __global real *yd = y + d * (size_t)nsamp_pad;
-    const int e = expo[d];
-
     if (t0 >= ncorr && t0 + VW + ncorr <= nsamp) {
         realv acc = c[0] * vloadv(0, xd + t0);
         for (int j = 1; j <= ncorr; j++)
@@ -40,4 +34,30 @@ __kernel void invn_band_toeplitz(__global const real *x, __global real *y,
         }
         yd[t] = ldexp(acc, e);
     }
+}
+
+__kernel void invn_band_toeplitz(__global const real *x, __global real *y,
+                                 __global const real *coef, __global const int *expo,
+                                 const int ncorr, const int nsamp, const int nsamp_pad)
+{
+    const size_t gid = get_global_id(0);
+    const size_t nblk = (size_t)(nsamp_pad / VW);
+    const size_t d = gid / nblk;
+    const int t0 = (int)(gid % nblk) * VW;
+    qcl_invn_block(x + d * (size_t)nsamp_pad, y + d * (size_t)nsamp_pad,
+                   coef + d * (size_t)(ncorr + 1), expo[d], t0, ncorr, nsamp);
+}
+
+__kernel void invn_band_toeplitz_batch(__global const real *x, __global real *y,
+                                       __global const real *coef, __global const int *expo,
+                                       const int ncorr, const int nsamp, const int nsamp_pad,
+                                       const int ndet)
+{
+    const size_t gid = get_global_id(0);
+    const size_t nblk = (size_t)(nsamp_pad / VW);
+    const size_t r = gid / nblk;
+    const size_t d = r % (size_t)ndet;
+    const int t0 = (int)(gid % nblk) * VW;
+    qcl_invn_block(x + r * (size_t)nsamp_pad, y + r * (size_t)nsamp_pad,
+                   coef + d * (size_t)(ncorr + 1), expo[d], t0, ncorr, nsamp);
 }

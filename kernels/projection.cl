@@ -284,3 +284,190 @@ __kernel void project_transpose_atomic(QCL_PEAK_ARGS,
                         freq_map, nfreq, kmax, cos_a, sin_a, nside, npix, tod, it, it + 1,
                         acc, pix0, npix_acc, 1);
 }
+
+/* ===== Batched forms: k right-hand sides per kernel pass ===========================
+ *
+ * The geometry of each (detector, sample block, sub-frequency, peak) — peak set-up,
+ * rotation, pixel, 2ψ, value — is computed once and used for the k columns. Layouts
+ * (k a runtime argument):
+ *   maps      (nmap, npix, k, 4)      the k (I, Q, U, 0) of one pixel contiguous
+ *   tod       (k, ndet, nsamp_pad)    one single-RHS TOD per column (N⁻¹ and the host
+ *                                     code work per slice; a work-item reads or writes
+ *                                     k runs of QCL_NB·VW consecutive samples)
+ *   H^T maps  (nmap, npix_acc, k, 4)  acc_t, as the input maps, over the RING window
+ *   partials  (Q, nmap, npix_acc, kc, 4)  deterministic H^T, kc <= k columns per pass
+ * Why pixel-major: the k gathers (scatters) of one sample go to one pixel, so with the k
+ * columns of a pixel side by side they share cache lines (4 float32 / 2 float64 columns
+ * per 64-byte line) and pages. Measured on PoCL (2 cores, 992 det × 1000 random
+ * pointings, nside 256, 8 maps), the forward kernel per RHS with maps (k, nmap, npix, 4)
+ * (one map set per column) was slower than with (nmap, npix, k, 4) at k = 4-16 by
+ * 2.0-2.5× in float32 and 1.4-2.0× in float64. In float32, accumulating the forward's
+ * k·QCL_NB sums in a private array instead of in the (L1-resident) output rows, or
+ * padding the column stride of the TOD (all k runs of a work-item alias modulo 4 KiB),
+ * made no measurable difference; the private array also overflowed PoCL's work-item
+ * stacks at large work-groups. With random pointings the kernels are bound by the
+ * latency of these gathers / scatters: k columns grow the touched maps k-fold (out of
+ * the caches), which caps the gain per RHS (benchmarks/batch.py).
+ * Column c of every batched result is bit-identical to the single-RHS kernel applied to
+ * column c: the per-column arithmetic, and the order of every sum, are those of
+ * project_forward / qcl_transpose_items (same items per partial map, same peak and
+ * sample order, same reduction order; FP_CONTRACT is off, see healpix.cl). For k = 1 the
+ * host runs project_forward (the layouts coincide; its sums stay in registers) and the
+ * batched H^T kernels.
+ */
+
+/* H on k columns. One work-item per (detector, QCL_NB blocks of VW samples) as in
+ * project_forward; the k output runs (in L1: k·QCL_NB·VW reals) are the accumulators. */
+__kernel void project_forward_batch(QCL_PEAK_ARGS,
+                                    __global const real *restrict maps,
+                                    __global real *restrict tod, const int k)
+{
+    const int nchunk = nsamp_pad / (VW * QCL_NB);
+    const int gid = get_global_id(0);
+    const int d = gid / nchunk;
+    if (d >= ndet) return;
+    const int tc = (gid - d * nchunk) * VW * QCL_NB;
+    const size_t cstride = (size_t)ndet * nsamp_pad;
+    __global real *td = tod + (size_t)d * nsamp_pad + tc;
+    const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
+    for (int c = 0; c < k; ++c)
+        for (int b = 0; b < QCL_NB; ++b) vstorev((realv)0, b, td + c * cstride);
+    for (int j = 0; j < nfreq; ++j) {
+        const real w = weight[d * nfreq + j];
+        const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
+        __global const real *m = maps + (size_t)freq_map[j] * npix * k * 4;
+        const int pstop = pk_start[d * nfreq + j + 1];
+        for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
+            const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
+                                              lam, inv2s2, w);
+            for (int b = 0; b < QCL_NB; ++b) {
+                const int t0 = tc + b * VW;
+                QCL_LOAD_ROTATION(t0)
+                QCL_PEAK_SAMPLES(pk)
+                const intv pixk = pix * k;            /* (pixel, column 0) in float4s */
+                for (int c = 0; c < k; ++c) {
+                    __global const real *mc = m + 4 * c;
+                    realv mI, mQ, mU;
+                    QCL_GATHER_IQU(mc, pixk, mI, mQ, mU)
+                    __global real *tp = td + c * cstride;
+                    realv o = vloadv(b, tp);
+                    o += pk.val * (mI + mQ * cc + mU * ss);
+                    vstorev(o, b, tp);
+                }
+            }
+        }
+    }
+}
+
+/* qcl_transpose_items on k columns: columns [c0, c0 + kc) of tod (k, ndet, nsamp_pad)
+ * accumulate into acc (nmap, npix_acc, kc, 4). */
+inline void qcl_transpose_items_batch(QCL_PEAK_ARGS, __global const real *restrict tod,
+                                      const int c0, const int kc,
+                                      const long start, const long stop,
+                                      __global acc_t *restrict acc, const int pix0,
+                                      const int npix_acc, const int atomic)
+{
+    const int nchunk = nsamp_pad / (VW * QCL_NB);
+    const size_t cstride = (size_t)ndet * nsamp_pad;
+    for (long it = start; it < stop; ++it) {
+        const int d = (int)(it / nchunk);
+        const int tc = (int)(it - (long)d * nchunk) * VW * QCL_NB;
+        __global const real *td = tod + (size_t)c0 * cstride + (size_t)d * nsamp_pad + tc;
+        const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
+        for (int j = 0; j < nfreq; ++j) {
+            const real w = weight[d * nfreq + j];
+            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
+            __global acc_t *m = acc + (size_t)freq_map[j] * npix_acc * kc * 4;
+            const int pstop = pk_start[d * nfreq + j + 1];
+            for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
+                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
+                                                  lam, inv2s2, w);
+                for (int b = 0; b < QCL_NB; ++b) {
+                    int live = 0;
+                    for (int c = 0; c < kc && !live; ++c)
+                        live = !all(vloadv(b, td + c * cstride) == (real)0);
+                    if (!live) continue;   /* padding: adds only zeros */
+                    const int t0 = tc + b * VW;
+                    QCL_LOAD_ROTATION(t0)
+                    QCL_PEAK_SAMPLES(pk)
+                    int pa[VW];
+                    vstorev(pix, 0, pa);
+                    for (int c = 0; c < kc; ++c) {
+                        const realv t = vloadv(b, td + c * cstride);
+                        if (all(t == (real)0)) continue;
+                        const realv wt = pk.val * t;
+                        real iv[VW], qv[VW], uv[VW];
+                        vstorev(wt, 0, iv);
+                        vstorev(wt * cc, 0, qv);
+                        vstorev(wt * ss, 0, uv);
+                        for (int l = 0; l < VW; ++l) {
+                            const unsigned int ip = (unsigned int)(pa[l] - pix0);
+                            if (ip >= (unsigned int)npix_acc) continue;   /* guard */
+                            __global acc_t *mp = m + 4 * ((size_t)ip * kc + c);
+                            if (atomic) {
+                                qcl_atomic_add(mp, iv[l]);
+                                qcl_atomic_add(mp + 1, qv[l]);
+                                qcl_atomic_add(mp + 2, uv[l]);
+                            } else {
+                                vstore4(vload4(0, mp) + (acc4_t)(iv[l], qv[l], uv[l], 0), 0,
+                                        mp);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/* Deterministic H^T on columns [c0, c0 + kc), first pass: work-item q of Q zeroes its
+ * partial map partials[q] (nmap, npix_acc, kc, 4) (10× faster on PoCL than pyopencl's
+ * Array.fill) and accumulates into it the same contiguous share of the items as
+ * project_transpose_partial, for all kc columns. Global size Q, local size 1. */
+__kernel void project_transpose_partial_batch(QCL_PEAK_ARGS,
+                                              __global const real *restrict tod,
+                                              const int c0, const int kc,
+                                              __global acc_t *restrict partials,
+                                              const int nmap, const int pix0,
+                                              const int npix_acc)
+{
+    const long q = get_global_id(0), nq = get_global_size(0);
+    const long nitems = (long)ndet * (nsamp_pad / (VW * QCL_NB));
+    const size_t n4 = (size_t)nmap * npix_acc * kc;
+    __global acc_t *part = partials + (size_t)q * n4 * 4;
+    for (size_t i = 0; i < n4; ++i) vstore4((acc4_t)0, i, part);
+    qcl_transpose_items_batch(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code,
+                              freq_par, freq_map, nfreq, kmax, cos_a, sin_a, nside, npix,
+                              tod, c0, kc, q * nitems / nq, (q + 1) * nitems / nq, part,
+                              pix0, npix_acc, 0);
+}
+
+/* Second pass when the kc columns of a pass are not all k: out (nrow, k, 4), rows
+ * (map, pixel), columns [c0, c0 + kc) = Σ_q partials[q] (nrow, kc, 4), q = 0..Q-1 in
+ * order (the sums of reduce_partials). */
+__kernel void reduce_partials_batch(__global const acc_t *restrict partials, const int nq,
+                                    const long nrow, const int kc, const int k, const int c0,
+                                    __global acc_t *restrict out)
+{
+    const long i = get_global_id(0);
+    const long n = nrow * kc * 4;
+    if (i >= n) return;
+    acc_t s = 0;
+    for (int q = 0; q < nq; ++q) s += partials[q * n + i];
+    const long row = i / (kc * 4), r = i - row * kc * 4;
+    out[row * k * 4 + (long)c0 * 4 + r] = s;
+}
+
+/* Atomic H^T on k columns (not bit-reproducible): one work-item per (detector, QCL_NB
+ * blocks), compare-and-swap additions into acc (nmap, npix_acc, k, 4). */
+__kernel void project_transpose_atomic_batch(QCL_PEAK_ARGS,
+                                             __global const real *restrict tod, const int k,
+                                             __global acc_t *restrict acc, const int pix0,
+                                             const int npix_acc)
+{
+    const long it = get_global_id(0);
+    if (it >= (long)ndet * (nsamp_pad / (VW * QCL_NB))) return;
+    qcl_transpose_items_batch(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code,
+                              freq_par, freq_map, nfreq, kmax, cos_a, sin_a, nside, npix,
+                              tod, 0, k, it, it + 1, acc, pix0, npix_acc, 1);
+}

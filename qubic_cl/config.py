@@ -207,6 +207,7 @@ class MapMakingConfig:
     maxiter: int = 500
     preconditioner: bool = True
     checkpoint_every: int = 10    # PCG iterations between checkpoints
+    batch: int = 0                # Monte-Carlo systems solved together (0: from memory)
 
     def validate(self, p="mapmaking"):
         _require(isinstance(self.nsub_out, int) and 0 <= self.nsub_out <= 64, f"{p}.nsub_out",
@@ -224,6 +225,8 @@ class MapMakingConfig:
                  "must be an integer >= 1", self.maxiter)
         _require(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
                  f"{p}.checkpoint_every", "must be an integer >= 1", self.checkpoint_every)
+        _require(isinstance(self.batch, int) and 0 <= self.batch <= 64, f"{p}.batch",
+                 "must be an integer in [0, 64] (0: chosen from the memory)", self.batch)
 
 
 COVARIANCES = ("mc", "knox")

@@ -2,10 +2,10 @@
 realisation or a validation script."""
 from __future__ import annotations
 
-from .mapmaking.pipeline import Reconstruction, reconstruct
+from .mapmaking.pipeline import Reconstruction, reconstruct, reconstruct_batch
 from .simulation import Simulation, run_simulation
 
-__all__ = ["simulate_and_reconstruct"]
+__all__ = ["simulate_and_reconstruct", "simulate_and_reconstruct_batch"]
 
 
 def _quiet(*args, **kwargs):
@@ -26,3 +26,18 @@ def simulate_and_reconstruct(cfg, progress: bool = False, log=None,
     rec = reconstruct(cfg, sim.pointing, sim.tods(), sim.true_maps(), checkpoint=checkpoint,
                       progress=progress, log=log)
     return sim, rec
+
+
+def simulate_and_reconstruct_batch(cfgs, progress: bool = False, log=None,
+                                   checkpoint=None) -> list[Reconstruction]:
+    """Simulate each of ``cfgs`` (configurations that differ only in their random seeds,
+    e.g. noise realisations), then reconstruct them together
+    (:func:`~qubic_cl.mapmaking.pipeline.reconstruct_batch`: one batched operator pass
+    per PCG iteration for all). Returns one Reconstruction per configuration, equal to
+    what :func:`simulate_and_reconstruct` gives for it. checkpoint : path of the batched
+    PCG state file (resumed if present)."""
+    log = log or _quiet
+    sims = [run_simulation(c, progress=False, log=log) for c in cfgs]
+    return reconstruct_batch(cfgs, sims[0].pointing, [s.tods() for s in sims],
+                             [s.true_maps() for s in sims], checkpoint=checkpoint,
+                             progress=progress, log=log)

@@ -49,8 +49,10 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     """Compute the missing realisations 0..nreal-1 into ``out``; returns all their paths."""
     from tqdm import tqdm
 
-    from ..end_to_end import simulate_and_reconstruct
+    from ..end_to_end import simulate_and_reconstruct, simulate_and_reconstruct_batch
     from ..io import save_npz
+    from ..mapmaking.pipeline import batch_size
+    from ..scanning import nsamp_from_config
     if not isinstance(nreal, int) or nreal < 1:
         raise ValueError(f"nreal: must be an integer >= 1 (got {nreal!r})")
     out = Path(out)
@@ -59,13 +61,26 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     todo = [k for k, p in enumerate(paths) if not p.is_file()]
     if len(todo) < nreal:
         log(f"  {nreal - len(todo)} of {nreal} noise realisations already done in {out}")
-    for k in tqdm(todo, desc="noise realisations", unit="real", disable=not progress):
-        c = noise_config(cfg, k)
-        _, rec = simulate_and_reconstruct(c)             # no progress bars, silent
-        save_npz(paths[k], maps=rec.maps.astype(np.float32), seenpix=rec.seenpix,
-                 nus=rec.nus, fwhm=rec.fwhm, seed_noise=c.noise.seed,
-                 seed_planck=c.mapmaking.seed_planck, niter=rec.niter,
-                 converged=rec.converged)
+    kb = batch_size(cfg, nsamp_from_config(cfg)) if todo else 1
+    if todo and kb > 1:
+        log(f"  {kb} realisations solved together (mapmaking.batch = {cfg.mapmaking.batch})")
+    bar = tqdm(total=len(todo), desc="noise realisations", unit="real", disable=not progress)
+    for first in range(0, len(todo), kb):
+        chunk = todo[first:first + kb]
+        cfgs = [noise_config(cfg, k) for k in chunk]
+        if len(chunk) == 1:
+            recs = [simulate_and_reconstruct(cfgs[0])[1]]        # no progress bars, silent
+        else:
+            ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
+            recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt)
+            ckpt.unlink(missing_ok=True)
+        for k, c, rec in zip(chunk, cfgs, recs):
+            save_npz(paths[k], maps=rec.maps.astype(np.float32), seenpix=rec.seenpix,
+                     nus=rec.nus, fwhm=rec.fwhm, seed_noise=c.noise.seed,
+                     seed_planck=c.mapmaking.seed_planck, niter=rec.niter,
+                     converged=rec.converged)
+        bar.update(len(chunk))
+    bar.close()
     return paths
 
 

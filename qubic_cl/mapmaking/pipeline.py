@@ -57,7 +57,8 @@ from .preconditioner import BlockPreconditioner, block_diagonal
 from .problem import PixelSet, QubicBlock, SpectralImagingProblem
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 
-__all__ = ["Reconstruction", "System", "build_system", "estimate_memory", "reconstruct"]
+__all__ = ["Reconstruction", "System", "build_system", "estimate_memory", "reconstruct",
+           "reconstruct_batch", "batch_size"]
 
 
 @dataclass
@@ -143,6 +144,8 @@ class System:
     seenpix: np.ndarray
     truth: np.ndarray | None
     timings: dict
+    #: {band: the TOD subtracted by the bandpass correction (ndet, nsamp) [W], or None}
+    corrections: dict = field(default_factory=dict)
 
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
@@ -178,6 +181,94 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
                           residuals, timings)
 
 
+#: settings that may differ between the data sets of one batch (the random draws)
+BATCH_FREE_KEYS = (("noise", "seed"), ("mapmaking", "seed_planck"))
+
+
+def _batch_key(cfg) -> dict:
+    d = cfg.to_dict()
+    for section, key in BATCH_FREE_KEYS:
+        d[section].pop(key)
+    return d
+
+
+def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint=None,
+                      progress: bool = True, log=print) -> list:
+    """Reconstruct k data sets that share one system matrix A, solved together.
+
+    cfgs : k SimulationConfig that differ at most in their random seeds (noise.seed,
+    mapmaking.seed_planck: e.g. the noise realisations of a Monte-Carlo); tods_list : k
+    {band: (tod, sigma)} with the same σ; true_maps_list : k {band: true maps} or None.
+    The k right-hand sides go through the batched operator (one kernel pass for all) and
+    :func:`~qubic_cl.mapmaking.pcg_batch.pcg_batch`; each Reconstruction equals the one
+    :func:`reconstruct` gives for that data set (bit for bit in float64). The estimator
+    ``fixed-outside`` is not batched.
+    """
+    from tqdm import tqdm
+
+    from .pcg_batch import pcg_batch
+    cfgs = list(cfgs)
+    k = len(cfgs)
+    true_maps_list = [None] * k if true_maps_list is None else list(true_maps_list)
+    if not k or len(tods_list) != k or len(true_maps_list) != k:
+        raise ValueError(f"cfgs, tods_list, true_maps_list: need k >= 1 of each, of one "
+                         f"length (got {k}, {len(tods_list)}, {len(true_maps_list)})")
+    key = _batch_key(cfgs[0])
+    for i, c in enumerate(cfgs):
+        if _batch_key(c) != key:
+            raise ValueError(f"cfgs[{i}]: a batch shares A, so its configurations may differ "
+                             "only in noise.seed and mapmaking.seed_planck")
+    if cfgs[0].mapmaking.estimator == "fixed-outside":
+        raise ValueError("mapmaking.estimator = 'fixed-outside' is not batched: use "
+                         "reconstruct() for each data set")
+    for i, tods in enumerate(tods_list):
+        for band, (_, sigma) in tods.items():
+            if not np.array_equal(np.asarray(sigma), np.asarray(tods_list[0][band][1])):
+                raise ValueError(f"tods_list[{i}]: σ of band {band} differs from the first "
+                                 "data set's (a batch shares N⁻¹)")
+    sys_ = build_system(cfgs[0], pointing, tods_list[0], true_maps_list[0])
+    for i in range(1, k):
+        _check_inputs(cfgs[i], pointing, tods_list[i])
+        _check_truth(cfgs[i], true_maps_list[i])
+    m = cfgs[0].mapmaking
+    problem, pixels, timings = sys_.problem, sys_.problem.pixels, dict(sys_.timings)
+    t = time.perf_counter()
+    data, truths, ext = [], [], []
+    for c, tods, true in zip(cfgs, tods_list, true_maps_list):
+        per_band = []
+        for band in c.bands.bands:
+            tod = np.asarray(tods[band][0], np.float64)
+            if sys_.corrections.get(band) is not None:
+                tod = tod - sys_.corrections[band]
+            per_band.append(tod)
+        data.append(per_band)
+        truth = _truth(c, true, sys_.fwhm)
+        truths.append(truth)
+        if problem.ext_weight is not None:
+            ext.append(_external(c, truth, sys_.bands, sys_.seenpix).maps)
+    B = problem.b_batch(data, ext if ext else None)
+    timings["rhs (batch)"] = time.perf_counter() - t
+    t = time.perf_counter()
+    bar = tqdm(total=m.maxiter, desc=f"PCG x{k}", unit="it", disable=not progress,
+               leave=False)
+    results = pcg_batch(problem.A_batch, B, sys_.M, tol=m.tol, maxiter=m.maxiter,
+                        checkpoint=checkpoint, checkpoint_every=m.checkpoint_every,
+                        progress=bar)
+    bar.close()
+    timings["pcg"] = time.perf_counter() - t
+    log(f"  PCG of {k} systems: {max(r.niter for r in results)} iterations, "
+        f"{sum(r.converged for r in results)} converged in {timings['pcg']:.1f} s")
+    unknown = pixels.mask()
+    out = []
+    for res, truth in zip(results, truths):
+        maps = pixels.unpack(res.x)
+        residuals = None if truth is None else np.where(unknown, maps - truth, 0.0)
+        out.append(Reconstruction(maps, sys_.nus, sys_.fwhm, sys_.bands, sys_.coverage,
+                                  sys_.seenpix, unknown, m.estimator, res.converged,
+                                  res.niter, res.history, truth, residuals, dict(timings)))
+    return out
+
+
 def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> System:
     """Everything :func:`reconstruct` needs before the PCG (same arguments); all input
     checks happen here, before any kernel runs."""
@@ -197,6 +288,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
 
     t = time.perf_counter()
     blocks, acqs, sbs, nus, fwhms, band_of_map = [], [], [], [], [], []
+    corrections = {}
     for k, band in enumerate(cfg.bands.bands):
         inst = QubicInstrument.from_config(cfg, band)
         sb = SubBands.from_config(cfg, band, reconstruction=True)
@@ -230,12 +322,14 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
             nus.append(sb.nu_rec)
         tod, sigma = tods[band]
         tod = np.asarray(tod, np.float64)
+        corrections[band] = None
         if m.bandpass_correction and (cfg.sky.dust or cfg.sky.synchrotron):
             fg = foreground_sky(cfg, sb)
             corr = bandpass_correction_maps(fg, sb)
             Hj = polychromatic_acquisition(inst, pointing, cfg.nside, sb,
                                            per_subfrequency_maps=True, dtype=dtype)
-            tod = tod - Hj(corr)
+            corrections[band] = Hj(corr)
+            tod = tod - corrections[band]
         n = cfg.noise
         invn = InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
                     nsamp_pad=acq.nsamp_pad, dtype=dtype)
@@ -271,20 +365,10 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         reached = np.ones_like(reached)
     on_patch = m.estimator in ("fixed-outside", "patch")
     pixels = PixelSet(cfg.nside, np.flatnonzero(seenpix if on_patch else reached))
-    truth = None if true_maps is None else np.concatenate([true_maps[b] for b in cfg.bands.bands])
-    if truth is not None and m.convolution == "operator" and not cfg.sky.smoothing:
-        # the reconstructed map i is at the resolution of its highest frequency. With
-        # sky.smoothing the given true maps are already the mean of the sub-maps smoothed
-        # at their own fwhm_j (the reference's maps_input_convolved, spec 4.5), within
-        # ~1e-2 of the sub-maps at min fwhm_j: smoothing them again would double-smooth
-        # (7% of the I RMS at nside 32), and the external data, made from the truth,
-        # would then contradict the QUBIC data.
-        truth = np.array([GaussianConvolution(cfg.nside, f, iter=SMOOTHING_ITER)(t)
-                          for f, t in zip(fwhm_rec, truth)])
+    truth = _truth(cfg, true_maps, fwhm_rec)
     ext_w = ext_m = x_out = None
     if m.estimator == "generic":
-        ext = external_data(truth, band_of_map, seenpix, seed=m.seed_planck,
-                            noise=m.planck_noise, beam=m.planck_beam)
+        ext = _external(cfg, truth, band_of_map, seenpix)
         ext_w, ext_m = ext.weight, ext.maps
     elif m.estimator == "fixed-outside":
         x_out = truth
@@ -309,7 +393,31 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         M = BlockPreconditioner(blk, pixels.pixels, stokes_axis=1).apply
     timings["preconditioner"] = time.perf_counter() - t
 
-    return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings)
+    return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings,
+                  corrections)
+
+
+def _truth(cfg, true_maps, fwhm_rec):
+    """(nmaps, 3, npix) the true maps at the resolution of the reconstructed ones, or None."""
+    if true_maps is None:
+        return None
+    truth = np.concatenate([true_maps[b] for b in cfg.bands.bands])
+    if cfg.mapmaking.convolution == "operator" and not cfg.sky.smoothing:
+        # the reconstructed map i is at the resolution of its highest frequency. With
+        # sky.smoothing the given true maps are already the mean of the sub-maps smoothed
+        # at their own fwhm_j (the reference's maps_input_convolved), within ~1e-2 of the
+        # sub-maps at min fwhm_j: smoothing them again would double-smooth (7% of the I
+        # RMS at nside 32), and the external data, made from the truth, would then
+        # contradict the QUBIC data.
+        truth = np.array([GaussianConvolution(cfg.nside, f, iter=SMOOTHING_ITER)(t)
+                          for f, t in zip(fwhm_rec, truth)])
+    return truth
+
+
+def _external(cfg, truth, band_of_map, seenpix):
+    m = cfg.mapmaking
+    return external_data(truth, band_of_map, seenpix, seed=m.seed_planck,
+                         noise=m.planck_noise, beam=m.planck_beam)
 
 
 def estimate_memory(cfg, nsamp: int) -> dict:
@@ -333,6 +441,27 @@ def estimate_memory(cfg, nsamp: int) -> dict:
         "PCG vectors, external data (host, float64)": 14 * nmaps * 3 * npix * 8,
         "preconditioner blocks (host, float64)": nmaps * npix * 15 * 8,
     }
+
+
+#: largest automatic batch (the gain per right-hand side flattens out beyond)
+MAX_AUTO_BATCH = 16
+
+
+def batch_size(cfg, nsamp: int, available: int | None = None) -> int:
+    """Systems a Monte-Carlo solves together: ``mapmaking.batch``, or with 0 the largest
+    k ≤ MAX_AUTO_BATCH whose simulations and reconstructions fit in half the available
+    memory (``available`` [bytes], default the system's)."""
+    if cfg.mapmaking.batch:
+        return cfg.mapmaking.batch
+    from ..preflight import available_memory
+    from ..simulation import estimate
+    available = available_memory() if available is None else available
+    if available is None:
+        return 1
+    mem = estimate_memory(cfg, nsamp)
+    shared = mem["preconditioner blocks (host, float64)"]
+    per = sum(mem.values()) - shared + estimate(cfg)["memory"]["TOD (host, all bands)"]
+    return int(max(1, min(MAX_AUTO_BATCH, (available // 2 - shared) // max(per, 1))))
 
 
 def _sed(cfg):

@@ -99,6 +99,37 @@ class QubicBlock:
         tod_dev = acq.forward_device(acq.maps_to_device(self._to_acq(m)), self._model_dev)
         return self._transpose_invn(tod_dev, m.shape[0])
 
+    # --- k right-hand sides at once (the batched operator) ---------------------------
+    def _to_acq_batch(self, M):
+        if self.conv is not None:
+            return np.array([self.conv(m) for m in M])
+        return M.reshape((M.shape[0],) + self.acq.shapein)
+
+    def _from_acq_batch(self, Y, nmaps):
+        if self.conv is not None:
+            return np.array([self.conv.T(y) for y in Y])
+        return Y.reshape(Y.shape[0], nmaps, 3, -1)
+
+    def _transpose_invn_batch(self, tod_dev, k, nmaps):
+        acq = self.acq
+        ntod = self.invn.apply_device_batch(tod_dev, k)
+        window = acq.transpose_device_batch(ntod, k).get()
+        return self._from_acq_batch(acq.window_to_maps_batch(window, k), nmaps)
+
+    def hthn_batch(self, M) -> np.ndarray:
+        """(k, nmaps, 3, npix) → Cᵀ Hᵀ N⁻¹ H C of each of the k map sets (one kernel pass
+        for all k)."""
+        acq, k = self.acq, M.shape[0]
+        tod_dev = acq.forward_device_batch(acq.maps_to_device_batch(self._to_acq_batch(M)), k)
+        return self._transpose_invn_batch(tod_dev, k, M.shape[1])
+
+    def rhs_batch(self, nmaps, tods) -> np.ndarray:
+        """Cᵀ Hᵀ N⁻¹ dᵢ of k TOD sets ``tods`` (k, ndet, nsamp) [W] (no sky fixed outside
+        the unknowns)."""
+        tods = np.asarray(tods)
+        return self._transpose_invn_batch(self.acq.tod_to_device_batch(tods), tods.shape[0],
+                                          nmaps)
+
     def rhs(self, nmaps, x_out=None) -> np.ndarray:
         """Cᵀ Hᵀ N⁻¹ (d − H C x_out)."""
         acq = self.acq
@@ -140,6 +171,37 @@ class SpectralImagingProblem:
             y += self.ext_weight * x
         self.napply += 1
         return y
+
+    def A_batch(self, X) -> np.ndarray:
+        """A applied to each of the stacked unknowns X (k, nmaps, 3, n), one batched kernel
+        pass per band; each column equals :meth:`A` of it."""
+        X = np.asarray(X)
+        full = self.pixels.unpack(X)
+        out = np.zeros_like(full)
+        for blk in self.blocks:
+            out[:, blk.map_slice] += blk.hthn_batch(full[:, blk.map_slice])
+        Y = self.pixels.pack(out)
+        if self.ext_weight is not None:
+            Y += self.ext_weight * X
+        self.napply += X.shape[0]
+        return Y
+
+    def b_batch(self, tods: list, ext_maps=None) -> np.ndarray:
+        """(k, nmaps, 3, n) right-hand sides of k data sets with this A: ``tods`` one
+        TOD (ndet, nsamp) [W] per block for each data set, ``ext_maps`` (k, nmaps, 3, npix)
+        external data (None without external data). Each equals :meth:`b` of that data."""
+        if self.x_out is not None:
+            raise ValueError("b_batch: a sky fixed outside the unknowns (fixed-outside) is "
+                             "not supported in batches")
+        k = len(tods)
+        out = np.zeros((k, self.nmaps, 3, self.pixels.npix))
+        for j, blk in enumerate(self.blocks):
+            nm = blk.map_slice.stop - blk.map_slice.start
+            out[:, blk.map_slice] += blk.rhs_batch(nm, np.stack([t[j] for t in tods]))
+        Y = self.pixels.pack(out)
+        if self.ext_weight is not None:
+            Y += self.ext_weight * self.pixels.pack(np.asarray(ext_maps))
+        return Y
 
     def b(self) -> np.ndarray:
         out = np.zeros((self.nmaps, 3, self.pixels.npix))

@@ -254,6 +254,164 @@ class Acquisition(Operator):
             out[:, :, self.pix0:self.pix0 + self.npix_acc] = window[..., :3].transpose(0, 2, 1)
             return out.reshape(self.shapein)
 
+    # --- k right-hand sides at once (the batched operator) ------------------------
+    # Layouts (kernels/projection.cl): maps (nmap, npix, k, 4), TOD (k, ndet, nsamp_pad),
+    # Hᵀ maps (nmap, npix_acc, k, 4). The geometry of each (detector, sample, sub-frequency,
+    # peak) is computed once for the k columns; column c of every result is bit-identical
+    # to the single-RHS method applied to column c.
+    def _check_k(self, k) -> int:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k: must be a positive integer (got {k!r})")
+        k = int(k)
+        if self.npix * k >= 2 ** 31:
+            raise ValueError(f"k: {k} columns of {self.npix} pixels overflow the kernels' "
+                             "int32 map indices")
+        return k
+
+    def _check_device(self, name, a, shape, dtype):
+        if a is not None and (tuple(a.shape) != tuple(shape) or a.dtype != dtype):
+            raise ValueError(f"{name}: expected a {np.dtype(dtype)} device array of shape "
+                             f"{tuple(shape)}, got {a.dtype} {tuple(a.shape)}")
+
+    def _batch_host(self, a, shape, name) -> np.ndarray:
+        a = np.asarray(a)
+        if a.ndim != len(shape) + 1 or a.shape[1:] != tuple(shape) or a.shape[0] < 1:
+            raise ValueError(f"{name}: expected shape (k, {', '.join(map(str, shape))}) "
+                             f"with k >= 1, got {a.shape}")
+        self._check_k(a.shape[0])
+        return a
+
+    def maps_to_device_batch(self, x):
+        """(k, *shapein) host maps, i.e. (k, nmap, 3, npix) or (k, 3, npix) when nmap = 1
+        → device maps (nmap, npix, k, 4): the k (I, Q, U, 0) of one pixel contiguous."""
+        x = self._batch_host(x, self.shapein, "x")
+        k = x.shape[0]
+        with self.device.timed("transfers"):
+            x = x.reshape(k, self.nmap, 3, self.npix)
+            il = np.zeros((self.nmap, self.npix, k, 4), self.dtype)
+            il[..., :3] = x.transpose(1, 3, 0, 2)
+            return self.device.to_device(il)
+
+    def tod_to_device_batch(self, y):
+        """(k, ndet, nsamp) host TOD → device TOD (k, ndet, nsamp_pad), zero padding."""
+        y = self._batch_host(y, self.shapeout, "y")
+        with self.device.timed("transfers"):
+            pad = np.zeros((y.shape[0], self.ndet, self.nsamp_pad), self.dtype)
+            pad[..., :self.nsamp] = y
+            return self.device.to_device(pad)
+
+    def forward_device_batch(self, maps_dev, k, tod_dev=None):
+        """H on k columns: device maps (nmap, npix, k, 4) (``maps_to_device_batch``) →
+        device TOD (k, ndet, nsamp_pad) (in ``tod_dev`` if given)."""
+        k = self._check_k(k)
+        dev = self.device
+        self._check_device("maps_dev", maps_dev, (self.nmap, self.npix, k, 4), self.dtype)
+        self._check_device("tod_dev", tod_dev, (k, self.ndet, self.nsamp_pad), self.dtype)
+        if tod_dev is None:
+            tod_dev = dev.empty((k, self.ndet, self.nsamp_pad), self.dtype)
+        # k = 1: the batched layouts are the single ones; the single kernel keeps its
+        # sums in registers (the batched one accumulates in the output rows)
+        name, extra = ("project_forward", ()) if k == 1 else \
+            ("project_forward_batch", (np.int32(k),))
+        kern = dev.kernel(self.dtype, name)
+        with dev.timed("kernels"):
+            kern(dev.queue, (self.nitems,), None, *self.kernel_args(), maps_dev.data,
+                 tod_dev.data, *extra)
+        return tod_dev
+
+    def batch_columns_per_pass(self, k, max_partial_bytes=None) -> int:
+        """Columns the deterministic ``transpose_device_batch`` handles per kernel pass:
+        all k unless the partial maps, npartials() × nmap × npix_acc × k × 4 accumulators,
+        exceed one allocation of the device (or ``max_partial_bytes``)."""
+        k = self._check_k(k)
+        limit = self.device.max_alloc if max_partial_bytes is None else \
+            min(int(max_partial_bytes), self.device.max_alloc)
+        per_col = self.npartials() * self.nmap * self.npix_acc * 4 * self.acc_dtype.itemsize
+        return int(max(1, min(k, limit // per_col)))
+
+    def transpose_device_batch(self, tod_dev, k, max_partial_bytes=None):
+        """Hᵀ on k columns: device TOD (k, ndet, nsamp_pad), zero in the padding → device
+        maps (nmap, npix_acc, k, 4) in the accumulator dtype, over the pixel window of
+        ``transpose_device``. Deterministic mode: the npartials() partial maps of the
+        single form, now k columns wide, reduced in the same order (column c is
+        bit-identical to ``transpose_device`` of column c); when the partials of all k
+        columns do not fit in one allocation (or in ``max_partial_bytes``), the columns
+        are done in passes of ``batch_columns_per_pass`` (the geometry is then computed
+        once per pass). The partial maps stay allocated between calls of the same shape
+        (``_partials_batch``), as the single form's do. k = 1 runs the batched kernels
+        too (bit-identical to the single form; they zero the partials themselves, which
+        is faster on PoCL than the single form's ``Array.fill``)."""
+        k = self._check_k(k)
+        self._check_device("tod_dev", tod_dev, (k, self.ndet, self.nsamp_pad), self.dtype)
+        with self.device.timed("kernels"):
+            return self._transpose_batch_launch(tod_dev, k, max_partial_bytes)
+
+    def _transpose_batch_launch(self, tod_dev, k, max_partial_bytes):
+        dev = self.device
+        nrow = self.nmap * self.npix_acc
+        window = (np.int32(self.pix0), np.int32(self.npix_acc))
+        if self.transpose_mode == "atomic":
+            out = dev.zeros((self.nmap, self.npix_acc, k, 4), self.acc_dtype)
+            kern = dev.kernel(self.dtype, "project_transpose_atomic_batch")
+            kern(dev.queue, (self.nitems,), None, *self.kernel_args(), tod_dev.data,
+                 np.int32(k), out.data, *window)
+            return out
+        out = dev.empty((self.nmap, self.npix_acc, k, 4), self.acc_dtype)
+        nq = self.npartials()
+        kc = self.batch_columns_per_pass(k, max_partial_bytes)
+        n = nrow * kc * 4
+        part = getattr(self, "_partials_batch", None)
+        if part is None or part.shape != (nq, n):
+            self._partials_batch = None
+            part = self._partials_batch = dev.empty((nq, n), self.acc_dtype)
+        kern = dev.kernel(self.dtype, "project_transpose_partial_batch")
+        for c0 in range(0, k, kc):
+            kp = min(kc, k - c0)
+            npass = nrow * kp * 4          # the kernel zeroes the partials
+            kern(dev.queue, (nq,), (1,), *self.kernel_args(), tod_dev.data, np.int32(c0),
+                 np.int32(kp), part.data, np.int32(self.nmap), *window)
+            if kp == k:
+                r = dev.kernel(self.dtype, "reduce_partials")
+                r(dev.queue, (npass,), None, part.data, np.int32(nq), np.int64(npass),
+                  out.data)
+            else:
+                r = dev.kernel(self.dtype, "reduce_partials_batch")
+                r(dev.queue, (npass,), None, part.data, np.int32(nq), np.int64(nrow),
+                  np.int32(kp), np.int32(k), np.int32(c0), out.data)
+        return out
+
+    def window_to_maps_batch(self, window, k) -> np.ndarray:
+        """(nmap, npix_acc, k, 4) pixel-window maps from ``transpose_device_batch`` →
+        host maps (k, *shapein), zero outside the window."""
+        k = self._check_k(k)
+        window = np.asarray(window)
+        if window.shape != (self.nmap, self.npix_acc, k, 4):
+            raise ValueError(f"window: expected shape {(self.nmap, self.npix_acc, k, 4)}, "
+                             f"got {window.shape}")
+        with self.device.timed("transfers"):
+            out = np.zeros((k, self.nmap, 3, self.npix), self.dtype)
+            out[..., self.pix0:self.pix0 + self.npix_acc] = \
+                window[..., :3].transpose(2, 0, 3, 1)
+            return out.reshape((k,) + self.shapein)
+
+    def apply_batch(self, x) -> np.ndarray:
+        """H on k map sets at once: (k, *shapein) → (k, *shapeout)."""
+        x = self._batch_host(x, self.shapein, "x")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("x: contains NaN or inf")
+        k = x.shape[0]
+        tod = self.forward_device_batch(self.maps_to_device_batch(x), k).get()
+        return tod[..., :self.nsamp]
+
+    def apply_transpose_batch(self, y) -> np.ndarray:
+        """Hᵀ on k TOD sets at once: (k, *shapeout) → (k, *shapein)."""
+        y = self._batch_host(y, self.shapeout, "y")
+        if not np.all(np.isfinite(y)):
+            raise ValueError("y: contains NaN or inf")
+        k = y.shape[0]
+        window = self.transpose_device_batch(self.tod_to_device_batch(y), k).get()
+        return self.window_to_maps_batch(window, k)
+
     def coverage(self, first_only: bool = True) -> np.ndarray:
         """(npix,) coverage map: I component of Hᵀ applied to a TOD of ones (spec 3.5),
         of the first (lowest) sub-frequency alone by default, as the reference does."""

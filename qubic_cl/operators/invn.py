@@ -125,6 +125,32 @@ class InvN(Operator):
               np.int32(self.nsamp_pad))
         return out
 
+    def apply_device_batch(self, tod_dev, k, out=None):
+        """N⁻¹ on k TOD sets at once: device TOD (k, ndet, nsamp_pad) → N⁻¹ of each of the
+        k (ndet, nsamp_pad) slices in ``out`` (a new device array by default; must not be
+        ``tod_dev``), zero in the padding. Each row is computed exactly as by
+        ``apply_device`` (a detector's coefficients serve its k rows)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k: must be a positive integer (got {k!r})")
+        k = int(k)
+        shape = (k, self.ndet, self.nsamp_pad)
+        for name, a in (("tod_dev", tod_dev), ("out", out)):
+            if a is not None and (tuple(a.shape) != shape or a.dtype != self.dtype):
+                raise ValueError(f"{name}: expected a {self.dtype} device array of shape "
+                                 f"{shape}, got {a.dtype} {tuple(a.shape)}")
+        dev = self.device
+        if out is None:
+            out = dev.empty(shape, self.dtype)
+        elif out.data == tod_dev.data:
+            raise ValueError("out: must not be the input array (N⁻¹ is not applied in place)")
+        kern = dev.kernel(self.dtype, "invn_band_toeplitz_batch")
+        nitems = k * self.ndet * self.nsamp_pad // self.vector_width
+        with dev.timed("kernels"):
+            kern(dev.queue, (nitems,), None, tod_dev.data, out.data, self._coef.data,
+                 self._expo.data, np.int32(self.ncorr), np.int32(self.nsamp),
+                 np.int32(self.nsamp_pad), np.int32(self.ndet))
+        return out
+
     # --- host-level application -----------------------------------------------------
     def tod_to_device(self, y):
         """(ndet, nsamp) host TOD → padded device TOD (ndet, nsamp_pad)."""

@@ -1,0 +1,149 @@
+"""The batched operator: seconds per right-hand side of H, Hᵀ and Hᵀ N⁻¹ H for k RHS.
+
+One band (150 GHz), 992 detectors × nsamp samples (default 1 000), nside 256, nsub 8
+sub-frequencies with one map per sub-frequency (nmap 8), kmax 8, fraction 0.99,
+deterministic Hᵀ, 1/f N⁻¹ (fknee 0.1 Hz, ncorr 10). For float32 and float64 and
+k ∈ {1, 2, 4, 8, 16}, all in this run on the current OpenCL device: the best of
+``--repeat`` timings (after one warm-up per precision) of the device-level calls
+``forward_device_batch``, ``transpose_device_batch`` and forward → ``apply_device_batch`` →
+transpose, divided by k; the speed-up against k = 1 of the same run; the single-RHS
+methods (``single`` row) for reference; and the device buffers alive at the peak of the
+chain (maps, two TOD, Hᵀ partial maps and result, geometry), from their sizes. No timed
+assertions.
+
+    .venv/bin/python benchmarks/batch.py                   # ~10 min on 2 cores
+    .venv/bin/python benchmarks/batch.py --dtype float32 --k 1,4,16 --pointing sweep
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquisition, sub_bands
+from qubic_cl.operators.invn import InvN
+from qubic_cl.scanning import sweeping_pointing
+
+NSIDE = 256
+
+
+def best_time(f, repeat):
+    q = get_device().queue
+    times = []
+    for _ in range(repeat):
+        q.finish()
+        t = time.perf_counter()
+        f()
+        q.finish()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def pointing(kind, nsamp):
+    if kind == "random":
+        return Pointing.random(nsamp, seed=1)
+    p = sweeping_pointing(duration=(nsamp - 0.5) / 3600, period=1.0)
+    assert p.nsamp == nsamp
+    return p
+
+
+def setup(args, dtype):
+    inst = QubicInstrument(150, kmax=8, fraction=0.99)
+    p = pointing(args.pointing, args.nsamp)
+    H = polychromatic_acquisition(inst, p, args.nside, sub_bands(150, args.nsub),
+                                  per_subfrequency_maps=True, dtype=dtype)
+    N = InvN.from_instrument(inst, p.nsamp, p.period, fknee=0.1, ncorr=10,
+                             nsamp_pad=H.nsamp_pad, dtype=dtype, device=H.device)
+    return H, N
+
+
+def device_bytes(*arrays) -> int:
+    return int(sum(a.nbytes for a in arrays if a is not None))
+
+
+def time_single(H, N, repeat):
+    rng = np.random.default_rng(0)
+    m = H.maps_to_device(rng.standard_normal(H.shapein, np.float32))
+    y = H.tod_to_device(rng.standard_normal(H.shapeout, np.float32))
+    tod = H.forward_device(m)
+    ntod = N.apply_device(tod)
+
+    def chain():
+        N.apply_device(H.forward_device(m, tod), ntod)
+        H.transpose_device(ntod)
+
+    chain()                                                  # warm-up: builds, first launch
+    return (best_time(lambda: H.forward_device(m, tod), repeat),
+            best_time(lambda: H.transpose_device(y), repeat), best_time(chain, repeat))
+
+
+def time_batch(H, N, k, repeat):
+    rng = np.random.default_rng(k)
+    m = H.maps_to_device_batch(rng.standard_normal((k,) + H.shapein, np.float32))
+    y = H.tod_to_device_batch(rng.standard_normal((k,) + H.shapeout, np.float32))
+    tod = H.forward_device_batch(m, k)
+    ntod = N.apply_device_batch(tod, k)
+    out = []
+
+    def chain():
+        N.apply_device_batch(H.forward_device_batch(m, k, tod), k, ntod)
+        out[:] = [H.transpose_device_batch(ntod, k)]
+
+    if k == 1:
+        chain()                                              # warm-up of the batch kernels
+    tf = best_time(lambda: H.forward_device_batch(m, k, tod), repeat)
+    tt = best_time(lambda: H.transpose_device_batch(y, k), repeat)
+    tc = best_time(chain, repeat)
+    geometry = device_bytes(*H._buf.values(), N._coef, N._expo)
+    peak = device_bytes(m, tod, ntod, H._partials_batch, out[0]) + geometry
+    parts = H._partials_batch.nbytes
+    H._partials_batch = None
+    return tf / k, tt / k, tc / k, peak, parts
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--nsamp", type=int, default=1000)
+    ap.add_argument("--nside", type=int, default=NSIDE)
+    ap.add_argument("--nsub", type=int, default=8)
+    ap.add_argument("--k", default="1,2,4,8,16", help="comma-separated batch sizes")
+    ap.add_argument("--dtype", default="float32,float64")
+    ap.add_argument("--pointing", choices=("random", "sweep"), default="random")
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args()
+    ks = sorted({int(v) for v in args.k.split(",")} | {1})
+    dev = get_device()
+    print(f"device: {dev.name} ({dev.compute_units} compute units)")
+    head = (f"{'dtype':>7} {'k':>6} {'H s/RHS':>8} {'x':>5} {'HT s/RHS':>8} {'x':>5} "
+            f"{'HTNH s/RHS':>10} {'x':>5} {'device MiB':>10} {'partials':>8}")
+    for name in args.dtype.split(","):
+        dtype = np.dtype(name)
+        H, N = setup(args, dtype)
+        if name == args.dtype.split(",")[0]:
+            print(f"150 GHz, {H.ndet} det x {H.nsamp} samples ({args.pointing} pointing), "
+                  f"nside {H.nside}, nsub {H.nu.size} per-sub-frequency maps (nmap {H.nmap}), "
+                  f"npix_acc {H.npix_acc}, {H.nevaluations:.3g} evaluations per RHS, "
+                  f"{H.npartials()} partial maps; x = speed-up per RHS against k = 1 (batch) "
+                  "of this run\n")
+            print(head)
+            print("-" * len(head))
+        fs, ts, cs = time_single(H, N, args.repeat)
+        print(f"{name:>7} {'single':>6} {fs:>8.3f} {'':>5} {ts:>8.3f} {'':>5} {cs:>10.3f}",
+              flush=True)
+        base = None
+        for k in ks:
+            f, t, c, peak, parts = time_batch(H, N, k, args.repeat)
+            base = base or (f, t, c)
+            print(f"{name:>7} {k:>6} {f:>8.3f} {base[0] / f:>5.2f} {t:>8.3f} "
+                  f"{base[1] / t:>5.2f} {c:>10.3f} {base[2] / c:>5.2f} {peak / 2**20:>10.0f} "
+                  f"{parts / 2**20:>8.0f}", flush=True)
+        del H, N
+    print("\ndevice MiB: buffers alive at the peak of Hᵀ N⁻¹ H (maps (nmap, npix, k, 4), "
+          "TOD and N⁻¹ TOD (k, ndet, nsamp_pad), Hᵀ partials and result, geometry);\n"
+          "partials: the Hᵀ partial maps alone, npartials x nmap x npix_acc x k x 4 "
+          "accumulators (float64).")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The OpenCL kernels on a GPU device, in under 5 minutes: kernel parity with the NumPy
+# twin, adjointness and determinism (single and batched), then the operator and batch
+# benchmarks. Run from the repository root on a GPU machine with the vendor's OpenCL ICD
+# (NVIDIA: libnvidia-opencl; see ../shared/notes/opencl-pocl.md):
+#
+#     bash benchmarks/gpu_check.sh            # picks the first GPU (qubic_cl's default)
+#     PYOPENCL_CTX=0:0 bash benchmarks/gpu_check.sh
+#
+# Prints the device, the test summary and the two benchmark tables; exits non-zero if a
+# test fails. Nothing is written in the repository.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+[ -x "$PY" ] || PY=python3
+echo "== device"
+"$PY" -m qubic_cl.cli devices
+echo "== kernel parity, adjointness, determinism (single and batched)"
+timeout 150 "$PY" -m pytest -q -p no:cacheprovider tests/operators/test_acquisition.py \
+    tests/operators/test_healpix_kernel.py tests/operators/test_invn.py \
+    tests/operators/test_batch.py tests/mapmaking/test_preconditioner.py
+echo "== operator benchmark (1 000 samples)"
+timeout 90 "$PY" benchmarks/operator.py --quick
+echo "== batched operator benchmark"
+timeout 60 "$PY" benchmarks/batch.py --nsamp 1000

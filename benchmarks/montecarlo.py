@@ -1,0 +1,100 @@
+"""Noise Monte-Carlo throughput: seconds per realisation, amortised, when k realisations
+are solved together (batched operator + batched PCG), against one at a time.
+
+Each row is one process (its peak RSS is the row's): k noise-only realisations of the
+configuration (default: the built-in full-scale one, nrec 1 and 2 per band) simulated,
+then reconstructed together to the tolerance. Rows: k ∈ --batches (k = 1 is today's
+single solve, the baseline), tolerances ∈ --tols.
+
+    .venv/bin/python benchmarks/montecarlo.py                       # full scale: hours
+    .venv/bin/python benchmarks/montecarlo.py --nside 64 --ndet 248 --npointings 1000 \\
+        --batches 1 4 8 --tols 1e-4 1e-8
+
+Columns: s/real (wall time of simulation + set-up + PCG, divided by k), the split
+sim / setup / pcg per realisation, iterations (largest of the batch), ratio to the k = 1
+row of the same nrec and tolerance, peak RSS of the row's process.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def row(nside, ndet, npointings, nrec, k, tol, precision):
+    from qubic_cl.analysis.montecarlo import noise_config
+    from qubic_cl.config import SimulationConfig
+    from qubic_cl.mapmaking.pipeline import reconstruct, reconstruct_batch
+    from qubic_cl.simulation import run_simulation
+    cfg = SimulationConfig(nside=nside, precision=precision)
+    cfg.instrument.ndet, cfg.pointing.npointings = ndet, npointings
+    cfg.bands.nrec = nrec
+    cfg.mapmaking.tol, cfg.mapmaking.maxiter = tol, 2000
+    cfgs = [noise_config(cfg.validate(), i) for i in range(k)]
+    t = time.perf_counter()
+    sims = [run_simulation(c, progress=False, log=lambda *a: None) for c in cfgs]
+    t_sim = time.perf_counter() - t
+    t = time.perf_counter()
+    if k == 1:
+        recs = [reconstruct(cfgs[0], sims[0].pointing, sims[0].tods(), sims[0].true_maps(),
+                            progress=False, log=lambda *a: None)]
+    else:
+        recs = reconstruct_batch(cfgs, sims[0].pointing, [s.tods() for s in sims],
+                                 [s.true_maps() for s in sims], progress=False,
+                                 log=lambda *a: None)
+    t_rec = time.perf_counter() - t
+    pcg = recs[0].timings["pcg"]
+    return {"nrec": nrec, "k": k, "tol": tol, "sim": t_sim / k,
+            "setup": (t_rec - pcg) / k, "pcg": pcg / k, "total": (t_sim + t_rec) / k,
+            "iterations": max(r.niter for r in recs),
+            "converged": all(r.converged for r in recs),
+            "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--nside", type=int, default=256)
+    ap.add_argument("--ndet", type=int, default=992)
+    ap.add_argument("--npointings", type=int, default=1000)
+    ap.add_argument("--nrec", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16])
+    ap.add_argument("--tols", type=float, nargs="+", default=[1e-4, 1e-8])
+    ap.add_argument("--precision", default="float32")
+    ap.add_argument("--row", nargs=3, metavar=("NREC", "K", "TOL"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.row:
+        nrec, k, tol = int(args.row[0]), int(args.row[1]), float(args.row[2])
+        print(json.dumps(row(args.nside, args.ndet, args.npointings, nrec, k, tol,
+                             args.precision)))
+        return
+    from qubic_cl.device import get_device
+    print(f"device: {get_device().name}")
+    print(f"noise-only realisations: 2 bands x {args.ndet} detectors x {args.npointings} "
+          f"pointings, nside {args.nside}, nsub 8, {args.precision}, generic estimator\n")
+    head = (f"{'nrec':>4} {'tol':>7} {'k':>3} {'s/real':>8} {'sim':>6} {'setup':>6} "
+            f"{'pcg':>7} {'iters':>5} {'ratio':>6} {'RSS GiB':>8}")
+    print(head + "\n" + "-" * len(head), flush=True)
+    t0 = time.perf_counter()
+    for nrec in args.nrec:
+        for tol in args.tols:
+            base = None
+            for k in args.batches:
+                cmd = [sys.executable, __file__, "--row", str(nrec), str(k), str(tol),
+                       "--nside", str(args.nside), "--ndet", str(args.ndet),
+                       "--npointings", str(args.npointings), "--precision", args.precision]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+                r = json.loads(out.strip().splitlines()[-1])
+                base = r["total"] if k == 1 else base
+                ratio = f"{base / r['total']:6.2f}" if base else "     -"
+                print(f"{nrec:>4} {tol:>7.0e} {k:>3} {r['total']:>8.2f} {r['sim']:>6.2f} "
+                      f"{r['setup']:>6.2f} {r['pcg']:>7.2f} {r['iterations']:>5} {ratio} "
+                      f"{r['rss_gib']:>8.2f}", flush=True)
+    print(f"\n(ratio: s/real of k = 1 over this row's, same nrec and tolerance; "
+          f"{time.perf_counter() - t0:.0f} s in all)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""Batched reconstruction of noise realisations: the batched system (A, b) column by
+column and the final maps equal the one-at-a-time ones bit for bit in float64; the
+Monte-Carlo gives the same files whatever its batch size."""
+import numpy as np
+import pytest
+
+from qubic_cl.analysis.montecarlo import noise_config, run_noise_realizations
+from qubic_cl.config import SimulationConfig
+from qubic_cl.end_to_end import simulate_and_reconstruct, simulate_and_reconstruct_batch
+from qubic_cl.mapmaking.pipeline import build_system, reconstruct_batch
+from qubic_cl.simulation import run_simulation
+
+pytestmark = pytest.mark.slow
+
+
+def _cfg(precision="float64", nrec=1, bands=(150, 220), **mm):
+    cfg = SimulationConfig(nside=16, precision=precision)
+    cfg.bands.bands, cfg.bands.nsub, cfg.bands.nrec = list(bands), 4, nrec
+    cfg.instrument.ndet, cfg.pointing.npointings = 30, 120
+    cfg.mapmaking.tol, cfg.mapmaking.maxiter = 1e-9, 400
+    for k, v in mm.items():
+        setattr(cfg.mapmaking, k, v)
+    return cfg.validate()
+
+
+@pytest.mark.parametrize("nrec, convolution", [(1, "none"), (2, "none"), (1, "operator")])
+def test_batched_system_equals_single_systems(nrec, convolution):
+    cfg = _cfg(nrec=nrec, convolution=convolution)
+    cfgs = [noise_config(cfg, k) for k in range(3)]
+    sims = [run_simulation(c, progress=False, log=lambda *a: None) for c in cfgs]
+    systems = [build_system(c, s.pointing, s.tods(), s.true_maps()) for c, s in zip(cfgs, sims)]
+    problem = systems[0].problem
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(3,) + problem.shape)
+    AX = problem.A_batch(X)
+    for x, ax in zip(X, AX):
+        assert np.array_equal(ax, problem.A(x))
+    data = [[np.asarray(s.tods()[b][0], np.float64) for b in cfg.bands.bands] for s in sims]
+    ext = [sys_.problem.pixels.unpack(sys_.problem.ext_maps) for sys_ in systems]
+    B = problem.b_batch(data, ext)
+    for b, sys_ in zip(B, systems):
+        assert np.array_equal(b, sys_.b)
+
+
+def test_batched_maps_equal_single_maps():
+    cfg = _cfg(nrec=2)
+    cfgs = [noise_config(cfg, k) for k in range(3)]
+    batch = simulate_and_reconstruct_batch(cfgs)
+    for c, rec in zip(cfgs, batch):
+        _, single = simulate_and_reconstruct(c)
+        assert rec.niter == single.niter and rec.converged
+        assert np.array_equal(rec.maps, single.maps)
+        assert np.array_equal(rec.residuals, single.residuals)
+
+
+def test_batch_refuses_what_does_not_share_A():
+    cfg = _cfg()
+    a, b = noise_config(cfg, 0), noise_config(cfg, 1)
+    sa = run_simulation(a, progress=False, log=lambda *x: None)
+    b.instrument.fraction = 0.9
+    with pytest.raises(ValueError, match=r"cfgs\[1\]"):
+        reconstruct_batch([a, b], sa.pointing, [sa.tods()] * 2, [sa.true_maps()] * 2)
+    fixed = _cfg(estimator="fixed-outside")
+    with pytest.raises(ValueError, match="fixed-outside"):
+        reconstruct_batch([fixed], sa.pointing, [sa.tods()], [sa.true_maps()])
+
+
+def test_monte_carlo_files_do_not_depend_on_the_batch(tmp_path):
+    maps = {}
+    for batch in (1, 3):
+        cfg = _cfg(precision="float32", bands=(150,), batch=batch)
+        paths = run_noise_realizations(cfg, 4, tmp_path / f"b{batch}", progress=False,
+                                       log=lambda *a: None)
+        maps[batch] = [np.load(p)["maps"] for p in paths]
+        assert not list((tmp_path / f"b{batch}").glob(".pcg_batch_*"))
+    for a, b in zip(maps[1], maps[3]):
+        assert np.array_equal(a, b)
