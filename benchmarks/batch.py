@@ -2,16 +2,18 @@
 
 One band (150 GHz), 992 detectors × nsamp samples (default 1 000), nside 256, nsub 8
 sub-frequencies with one map per sub-frequency (nmap 8), kmax 8, fraction 0.99,
-deterministic Hᵀ, 1/f N⁻¹ (fknee 0.1 Hz, ncorr 10). For float32 and float64 and
-k ∈ {1, 2, 4, 8, 16}, all in this run on the current OpenCL device: the best of
-``--repeat`` timings (after one warm-up per precision) of the device-level calls
-``forward_device_batch``, ``transpose_device_batch`` and forward → ``apply_device_batch`` →
-transpose, divided by k; the speed-up against k = 1 of the same run; the single-RHS
-methods (``single`` row) for reference; and the device buffers alive at the peak of the
-chain (maps, two TOD, Hᵀ partial maps and result, geometry), from their sizes. No timed
-assertions.
+deterministic Hᵀ, 1/f N⁻¹ (fknee 0.1 Hz, ncorr 10), random pointings (as
+benchmarks/operator.py) or a sweeping scan (--pointing sweep). For float32 and float64
+and k ∈ {1, 2, 4, 8, 16}, all in this run on the current OpenCL device: the best over
+``--repeat`` rounds (each round times every k once, after one warm-up per precision, so
+that other load on the machine biases all k alike) of the device-level calls
+``forward_device_batch``, ``transpose_device_batch`` and forward → ``apply_device_batch``
+→ transpose, divided by k; the speed-up per RHS against k = 1 of the same run; the
+single-RHS methods (``single`` row) for reference; and the device buffers alive at the
+peak of the chain (maps, two TOD, Hᵀ partial maps and result, geometry), from their
+sizes. No timed assertions.
 
-    .venv/bin/python benchmarks/batch.py                   # ~10 min on 2 cores
+    .venv/bin/python benchmarks/batch.py                   # ~15 min on 2 cores
     .venv/bin/python benchmarks/batch.py --dtype float32 --k 1,4,16 --pointing sweep
 """
 from __future__ import annotations
@@ -73,7 +75,6 @@ def time_single(H, N, repeat):
         N.apply_device(H.forward_device(m, tod), ntod)
         H.transpose_device(ntod)
 
-    chain()                                                  # warm-up: builds, first launch
     return (best_time(lambda: H.forward_device(m, tod), repeat),
             best_time(lambda: H.transpose_device(y), repeat), best_time(chain, repeat))
 
@@ -90,8 +91,6 @@ def time_batch(H, N, k, repeat):
         N.apply_device_batch(H.forward_device_batch(m, k, tod), k, ntod)
         out[:] = [H.transpose_device_batch(ntod, k)]
 
-    if k == 1:
-        chain()                                              # warm-up of the batch kernels
     tf = best_time(lambda: H.forward_device_batch(m, k, tod), repeat)
     tt = best_time(lambda: H.transpose_device_batch(y, k), repeat)
     tc = best_time(chain, repeat)
@@ -99,7 +98,24 @@ def time_batch(H, N, k, repeat):
     peak = device_bytes(m, tod, ntod, H._partials_batch, out[0]) + geometry
     parts = H._partials_batch.nbytes
     H._partials_batch = None
-    return tf / k, tt / k, tc / k, peak, parts
+    return np.array([tf / k, tt / k, tc / k]), peak, parts
+
+
+def measure(H, N, ks, rounds):
+    """Best time per RHS of each k over ``rounds`` rounds, each round timing every k once
+    in turn (other load on the machine then biases all k alike)."""
+    time_single(H, N, 1)                                     # warm-up: builds, first launch
+    time_batch(H, N, 2, 1)
+    single = np.full(3, np.inf)
+    batch = {k: np.full(3, np.inf) for k in ks}
+    memory = {}
+    for _ in range(rounds):
+        single = np.minimum(single, time_single(H, N, 1))
+        for k in ks:
+            t, peak, parts = time_batch(H, N, k, 1)
+            batch[k] = np.minimum(batch[k], t)
+            memory[k] = (peak, parts)
+    return single, batch, memory
 
 
 def main():
@@ -110,7 +126,7 @@ def main():
     ap.add_argument("--k", default="1,2,4,8,16", help="comma-separated batch sizes")
     ap.add_argument("--dtype", default="float32,float64")
     ap.add_argument("--pointing", choices=("random", "sweep"), default="random")
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=2, help="rounds over all k")
     args = ap.parse_args()
     ks = sorted({int(v) for v in args.k.split(",")} | {1})
     dev = get_device()
@@ -128,13 +144,12 @@ def main():
                   "of this run\n")
             print(head)
             print("-" * len(head))
-        fs, ts, cs = time_single(H, N, args.repeat)
-        print(f"{name:>7} {'single':>6} {fs:>8.3f} {'':>5} {ts:>8.3f} {'':>5} {cs:>10.3f}",
-              flush=True)
-        base = None
+        single, batch, memory = measure(H, N, ks, args.repeat)
+        print(f"{name:>7} {'single':>6} {single[0]:>8.3f} {'':>5} {single[1]:>8.3f} {'':>5} "
+              f"{single[2]:>10.3f}")
+        base = batch[1]
         for k in ks:
-            f, t, c, peak, parts = time_batch(H, N, k, args.repeat)
-            base = base or (f, t, c)
+            (f, t, c), (peak, parts) = batch[k], memory[k]
             print(f"{name:>7} {k:>6} {f:>8.3f} {base[0] / f:>5.2f} {t:>8.3f} "
                   f"{base[1] / t:>5.2f} {c:>10.3f} {base[2] / c:>5.2f} {peak / 2**20:>10.0f} "
                   f"{parts / 2**20:>8.0f}", flush=True)

@@ -166,6 +166,10 @@ def _simulate_steps(args, then_reconstruct: bool = False):
         _check_memory(args, rec_mem, "the reconstruction")
     _check_memory(args, est["memory_total"], "the simulation")
     if args.dry_run:
+        from .mapmaking.pipeline import batch_size
+        how = "from the memory" if cfg.mapmaking.batch == 0 else "set"
+        print(f"noise Monte-Carlo: {batch_size(cfg, est['nsamp'])} realisations solved "
+              f"together (mapmaking.batch = {cfg.mapmaking.batch}: {how})")
         return 0
     out = folders.output_folder(cfg.output, "output folder (--out)")
     with folders.claim(out, f"qubic-cl {args.command}"):
