@@ -22,15 +22,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device import get_device, real_dtype, vector_width
+from ..device import VECTOR_WIDTH, get_device, real_dtype, samples_per_item, vector_width
 from ..instrument.nep import DETECTOR_NEP
 from ..noise import check_int, check_one_over_f, noise_sigma, psd_shape
 from .core import Operator
 
 __all__ = ["InvN", "invntt_coefficients", "PAD"]
 
-#: default padding quantum of device TOD (the acquisition's, float32)
-PAD = 128
+#: default padding quantum of device TOD: the acquisition's, for either precision
+PAD = max(samples_per_item(dt) for dt in VECTOR_WIDTH)
 
 
 def invntt_coefficients(sigma, nsamp, period, fknee=0.0, fslope=1.0, ncorr=10) -> np.ndarray:
