@@ -90,6 +90,7 @@ def main():
         cfg.instrument.ndet, cfg.pointing.npointings = args.ndet, args.npointings
         cfg.bands.nrec = nrec
         results.append(study(cfg.validate(), args.tol_ref))
+        save_text(out / "pcg_tolerance.partial.json", json.dumps(results, indent=1))
     print(f"\nmap error / noise RMS per pixel on the patch (max over maps and I, Q, U), "
           f"nside {args.nside}, {args.ndet} detectors x {args.npointings} pointings")
     head = f"{'residual':>9}" + "".join(f"  {'nrec ' + str(r['nrec']):>16}" for r in results)
