@@ -25,7 +25,7 @@ import numpy as np
 
 from ..io import InputFileError
 
-__all__ = ["pcg", "PCGResult"]
+__all__ = ["pcg", "PCGResult", "load_checkpoint", "rhs_fingerprint"]
 
 
 @dataclass
@@ -41,7 +41,8 @@ class PCGResult:
     resumed_from: int = 0
 
 
-def _fingerprint(b) -> str:
+def rhs_fingerprint(b) -> str:
+    """SHA-1 of the right-hand side(s) b in float64: what a checkpoint belongs to."""
     return hashlib.sha1(np.ascontiguousarray(b, np.float64).tobytes()).hexdigest()
 
 
@@ -55,8 +56,9 @@ _STATE = ("x", "r", "d", "delta", "iteration", "fingerprint", "converged", "h_it
 _RESTART = "delete it to restart the PCG from the beginning"
 
 
-def _load(path: Path) -> dict:
-    """The arrays of the checkpoint ``path``; InputFileError if it is damaged or foreign."""
+def load_checkpoint(path: Path, keys=_STATE) -> dict:
+    """The arrays ``keys`` of the checkpoint ``path``; InputFileError if it is damaged or
+    foreign."""
     with open(path, "rb") as fh:
         magic = fh.read(4)
     if magic not in (b"PK\x03\x04", b"PK\x05\x06"):     # the zip signatures np.load knows
@@ -64,11 +66,11 @@ def _load(path: Path) -> dict:
                              f"archive); {_RESTART}")
     try:
         with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in _STATE if k not in f.files]
+            missing = [k for k in keys if k not in f.files]
             if missing:
                 raise InputFileError(f"checkpoint: {path} is not a PCG checkpoint (missing "
                                      f"arrays {', '.join(missing)}); {_RESTART}")
-            return {k: f[k] for k in _STATE}
+            return {k: f[k] for k in keys}
     except InputFileError:
         raise
     # truncated or corrupt: BadZipFile (no central directory, bad CRC), EOFError, ValueError
@@ -116,11 +118,11 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
     bnorm = np.linalg.norm(b)
     if bnorm == 0:
         return PCGResult(np.zeros_like(b), True, 0, [])
-    fp = _fingerprint(b)
+    fp = rhs_fingerprint(b)
     ckpt = Path(checkpoint) if checkpoint else None
     start, history, t_offset = 0, [], 0.0
     if ckpt is not None and ckpt.is_file():
-        f = _load(ckpt)
+        f = load_checkpoint(ckpt)
         if str(f["fingerprint"]) != fp:
             raise ValueError(f"checkpoint: {ckpt} belongs to another problem (its "
                              "right-hand side differs); delete it or choose another path")

@@ -15,13 +15,12 @@ bit.
 from __future__ import annotations
 
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ..io import InputFileError, save_npz
-from .pcg import PCGResult, _fingerprint
+from .pcg import PCGResult, load_checkpoint, rhs_fingerprint
 
 __all__ = ["pcg_batch"]
 
@@ -31,18 +30,8 @@ _RESTART = "delete it to restart the PCG from the beginning"
 
 
 def _load(path: Path, B: np.ndarray) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in _STATE if k not in f.files]
-            if missing:
-                raise InputFileError(f"checkpoint: {path} is not a batched PCG checkpoint "
-                                     f"(missing {', '.join(missing)}); {_RESTART}")
-            state = {k: f[k] for k in _STATE}
-    except InputFileError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise InputFileError(f"checkpoint: {path} is damaged ({exc}); {_RESTART}") from exc
-    if str(state["fingerprint"]) != _fingerprint(B):
+    state = load_checkpoint(path, _STATE)
+    if str(state["fingerprint"]) != rhs_fingerprint(B):
         raise ValueError(f"checkpoint: {path} belongs to another problem (its right-hand "
                          "sides differ); delete it or choose another path")
     k = B.shape[0]
@@ -114,7 +103,7 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
             return
         flat = [h for hist in histories for h in hist]
         save_npz(ckpt, x=X, r=R, d=D, delta=delta, iteration=iters, converged=done,
-                 fingerprint=np.array(_fingerprint(B)),
+                 fingerprint=np.array(rhs_fingerprint(B)),
                  h_iter=np.array([h["iteration"] for h in flat], int),
                  h_res=np.array([h["residual"] for h in flat], float),
                  h_time=np.array([h["time"] for h in flat], float),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["angular_distance", "radial_profile"]
+__all__ = ["angular_distance", "as_mask", "has_value", "radial_profile"]
 
 _UNSEEN = -1.6375e30  # healpy.UNSEEN
 
@@ -19,7 +19,8 @@ def _nside(npix: int) -> int:
     return hp.npix2nside(int(npix))  # raises ValueError for a non-HEALPix size
 
 
-def _as_mask(mask, npix):
+def as_mask(mask, npix):
+    """(npix,) bool of ``mask`` (None stays None); ValueError for another shape."""
     if mask is None:
         return None
     mask = np.asarray(mask)
@@ -28,7 +29,7 @@ def _as_mask(mask, npix):
     return mask.astype(bool)
 
 
-def _valid(x):
+def has_value(x):
     """Pixels carrying a value: finite and not healpy's UNSEEN."""
     return np.isfinite(x) & (x != _UNSEEN)
 
@@ -83,7 +84,7 @@ def radial_profile(maps, center, mask=None, nbins: int = 20, rmax: float | None 
     nbins = int(nbins)
     if nbins < 1:
         raise ValueError("nbins must be >= 1")
-    mask = _as_mask(mask, npix)
+    mask = as_mask(mask, npix)
     use = np.ones(npix, bool) if mask is None else mask
 
     dist = angular_distance(nside, center)
@@ -102,7 +103,7 @@ def radial_profile(maps, center, mask=None, nbins: int = 20, rmax: float | None 
 
     lead = maps.shape[:-1]
     flat = maps.reshape(-1, npix)
-    ok = _valid(flat)
+    ok = has_value(flat)
     sq = np.where(ok, flat, 0.0) ** 2
     sel = k >= 0
     ks = k[sel]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..instrument.bands import ghz_label
+from ..mapmaking.profiles import as_mask, has_value
 from .base import STOKES, UNSEEN, new_figure, save_png
 
 __all__ = ["plot_maps", "plot_radial_profile"]
@@ -21,20 +22,6 @@ __all__ = ["plot_maps", "plot_radial_profile"]
 def _nside(npix: int) -> int:
     import healpy as hp
     return hp.npix2nside(int(npix))  # raises ValueError for a non-HEALPix size
-
-
-def _as_mask(mask, npix):
-    if mask is None:
-        return None
-    mask = np.asarray(mask)
-    if mask.shape != (npix,):
-        raise ValueError(f"mask must have shape ({npix},), got {mask.shape}")
-    return mask.astype(bool)
-
-
-def _valid(x):
-    """Pixels carrying a value: finite and not healpy's UNSEEN."""
-    return np.isfinite(x) & (x != UNSEEN)
 
 
 def _gnomonic(maps, center, reso_arcmin, xsize, mask):
@@ -51,7 +38,7 @@ def _gnomonic(maps, center, reso_arcmin, xsize, mask):
         if mask is not None:
             m[~mask] = UNSEEN
         img = proj.projmap(m, lambda x, y, z: hp.vec2pix(nside, x, y, z))
-        imgs.append(np.ma.masked_where(~_valid(img), img))
+        imgs.append(np.ma.masked_where(~has_value(img), img))
     half = 0.5 * xsize * reso_arcmin / 60.0
     return np.ma.stack(imgs), (half, -half, -half, half)
 
@@ -103,7 +90,7 @@ def plot_maps(path, input_maps, output_maps, center, reso_arcmin: float = 15,
         raise ValueError(f"input and output maps must both be (nrec, 3, npix), got "
                          f"{inp.shape} and {out.shape}")
     nrec, _, npix = inp.shape
-    mask = _as_mask(mask, npix)
+    mask = as_mask(mask, npix)
     if titles is not None and len(titles) != nrec:
         raise ValueError(f"titles must have {nrec} entries")
     if nus is not None and len(nus) != nrec:
