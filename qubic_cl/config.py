@@ -187,6 +187,7 @@ class NoiseConfig:
 
 ESTIMATORS = ("generic", "fixed-outside", "none", "patch")
 CONVOLUTIONS = ("none", "operator", "appendix-b")
+PRECONDITIONERS = ("coupled", "block", "none")
 
 
 @dataclass
@@ -205,9 +206,14 @@ class MapMakingConfig:
     bandpass_correction: bool = True
     tol: float = 1e-8             # relative residual of the PCG
     maxiter: int = 500
-    preconditioner: bool = True
+    preconditioner: str = "coupled"  # coupled: per-pixel (3 nrec)² blocks of a band | block:
+                                  # per-map 3x3 (I, Q, U) blocks | none (true/false of
+                                  # earlier versions read as coupled/none)
     checkpoint_every: int = 10    # PCG iterations between checkpoints
     batch: int = 0                # Monte-Carlo systems solved together (0: from memory)
+    deflation: int = 0            # Ritz vectors of a Monte-Carlo's first solve deflating
+                                  # the later ones (0: off; README: ~10 % fewer iterations
+                                  # measured, less than its cost); single solves never
 
     def validate(self, p="mapmaking"):
         _require(isinstance(self.nsub_out, int) and 0 <= self.nsub_out <= 64, f"{p}.nsub_out",
@@ -216,6 +222,8 @@ class MapMakingConfig:
                  "must be '', 'trapezoid' or 'midpoint'", self.rule_out)
         _require(self.convolution in CONVOLUTIONS, f"{p}.convolution",
                  f"must be one of {CONVOLUTIONS}", self.convolution)
+        _require(self.preconditioner in PRECONDITIONERS, f"{p}.preconditioner",
+                 f"must be one of {PRECONDITIONERS}", self.preconditioner)
         _require(self.estimator in ESTIMATORS, f"{p}.estimator",
                  f"must be one of {ESTIMATORS}", self.estimator)
         _require(0 < self.coverage_cut < 1, f"{p}.coverage_cut", "must be in (0, 1)",
@@ -227,6 +235,9 @@ class MapMakingConfig:
                  f"{p}.checkpoint_every", "must be an integer >= 1", self.checkpoint_every)
         _require(isinstance(self.batch, int) and 0 <= self.batch <= 64, f"{p}.batch",
                  "must be an integer in [0, 64] (0: chosen from the memory)", self.batch)
+        _require(isinstance(self.deflation, int) and 0 <= self.deflation <= 256,
+                 f"{p}.deflation", "must be an integer in [0, 256] (0: no deflation)",
+                 self.deflation)
 
 
 COVARIANCES = ("mc", "knox")
@@ -428,6 +439,8 @@ def apply_overrides(d: dict, overrides) -> dict:
 
 #: keys renamed since earlier versions: (section, old) -> new
 RENAMED = {("mapmaking", "external"): "estimator"}
+#: values of earlier versions still read: (section, key) -> {old value: new value}
+LEGACY_VALUES = {("mapmaking", "preconditioner"): {True: "coupled", False: "none"}}
 
 
 def _build(sec, sub, name):
@@ -435,6 +448,10 @@ def _build(sec, sub, name):
     for (section, old), new in RENAMED.items():
         if section == name and old in sub:
             raise ConfigError(f"{name}.{old}: renamed {name}.{new} (same values)")
+    for (section, key), table in LEGACY_VALUES.items():
+        v = sub.get(key) if section == name else None
+        if isinstance(v, bool) and v in table:     # bool: not confused with 0 / 1
+            sub = {**sub, key: table[v]}
     unknown = set(sub) - names
     if unknown:
         raise ConfigError(f"{name}: unknown key(s) {', '.join(sorted(unknown))} "

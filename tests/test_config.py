@@ -35,12 +35,23 @@ def test_partial_file_uses_defaults(tmp_path):
     ("[noise]\nnep = 1\n", "noise: unknown key"),
     ("colour = 'blue'\n", "unknown top-level"),
     ("[mapmaking]\nexternal = 'none'\n", "mapmaking.external: renamed mapmaking.estimator"),
+    ("[mapmaking]\npreconditioner = 'jacobi'\n", "mapmaking.preconditioner: must be one of"),
+    ("[mapmaking]\npreconditioner = 1\n", "mapmaking.preconditioner: expected str"),
+    ("[mapmaking]\ndeflation = 300\n", r"mapmaking.deflation: must be an integer in \[0, 256\]"),
 ])
 def test_bad_values(tmp_path, text, match):
     path = tmp_path / "c.toml"
     path.write_text(text)
     with pytest.raises(ConfigError, match=match):
         SimulationConfig.from_toml(path).validate()
+
+
+@pytest.mark.parametrize("old, new", [("true", "coupled"), ("false", "none")])
+def test_legacy_preconditioner_values(tmp_path, old, new):
+    """Configurations of earlier versions (preconditioner = true / false) still load."""
+    path = tmp_path / "c.toml"
+    path.write_text(f"[mapmaking]\npreconditioner = {old}\n")
+    assert SimulationConfig.from_toml(path).validate().mapmaking.preconditioner == new
 
 
 def test_missing_and_invalid_file(tmp_path):

@@ -6,6 +6,12 @@ realisations are independent and reproducible whatever order or subset is comput
 Each finished realisation is written atomically to ``<out>/noise_<k>.npz``; a killed
 run continues where it stopped and never recomputes a finished realisation.
 
+Solver (``mapmaking``): ``batch`` realisations are solved together (one batched operator
+pass per PCG iteration), and with ``deflation = k > 0`` every realisation but 0 is
+solved by the PCG deflated by the k Ritz vectors of realisation 0's solve
+(``mapmaking.deflation``; kept in ``<out>/.deflation_<k>.npz``). Realisation 0 is then
+solved first and alone, so every file is the same whatever the batch size.
+
 File content: ``maps`` (nrec, 3, npix) float32 [µK_CMB] (the noise maps = residuals,
 0 outside the unknowns), ``seenpix`` (npix,) bool, ``nus`` (nrec,) [Hz], ``fwhm``
 (nrec,) [rad], ``seed_noise``, ``seed_planck``, ``niter``, ``converged``.
@@ -24,6 +30,7 @@ import numpy as np
 
 from ..config import RENAMED
 from ..io import InputFileError, load_npz, read_json
+from ..mapmaking.deflation import Recycler
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
            "load_realizations", "noise_maps", "check_output_folder"]
@@ -50,7 +57,6 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     from tqdm import tqdm
 
     from ..end_to_end import simulate_and_reconstruct, simulate_and_reconstruct_batch
-    from ..io import save_npz
     from ..mapmaking.pipeline import batch_size
     from ..scanning import nsamp_from_config
     if not isinstance(nreal, int) or nreal < 1:
@@ -64,24 +70,51 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     kb = batch_size(cfg, nsamp_from_config(cfg)) if todo else 1
     if todo and kb > 1:
         log(f"  {kb} realisations solved together (mapmaking.batch = {cfg.mapmaking.batch})")
+    nvec = cfg.mapmaking.deflation
+    recycle = None
+    if todo and nvec:
+        # The deflation space is always that of realisation 0's solve, so that every
+        # realisation's maps are the same whatever the batch size and the order of runs
+        # (and bit for bit in float64): realisation 0 is solved alone, and solved again
+        # to rebuild the space when its file is gone.
+        recycle = Recycler(nvec, out / f".deflation_{nvec}.npz", harvest=_harvest(cfg),
+                           chunk=kb)
+        if not recycle.path.is_file():
+            log(f"  deflation: {nvec} Ritz vectors from the solve of realisation 0")
+            c0 = noise_config(cfg, 0)
+            rec0 = simulate_and_reconstruct(c0, recycle=recycle)[1]
+            if 0 in todo:
+                _save_realization(paths[0], c0, rec0)
+                todo.remove(0)
     bar = tqdm(total=len(todo), desc="noise realisations", unit="real", disable=not progress)
     for first in range(0, len(todo), kb):
         chunk = todo[first:first + kb]
         cfgs = [noise_config(cfg, k) for k in chunk]
         if len(chunk) == 1:
-            recs = [simulate_and_reconstruct(cfgs[0])[1]]        # no progress bars, silent
+            recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle)[1]]   # silent
         else:
             ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
-            recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt)
+            recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt, recycle=recycle)
             ckpt.unlink(missing_ok=True)
         for k, c, rec in zip(chunk, cfgs, recs):
-            save_npz(paths[k], maps=rec.maps.astype(np.float32), seenpix=rec.seenpix,
-                     nus=rec.nus, fwhm=rec.fwhm, seed_noise=c.noise.seed,
-                     seed_planck=c.mapmaking.seed_planck, niter=rec.niter,
-                     converged=rec.converged)
+            _save_realization(paths[k], c, rec)
         bar.update(len(chunk))
     bar.close()
     return paths
+
+
+def _save_realization(path, c, rec):
+    from ..io import save_npz
+    save_npz(path, maps=rec.maps.astype(np.float32), seenpix=rec.seenpix, nus=rec.nus,
+             fwhm=rec.fwhm, seed_noise=c.noise.seed, seed_planck=c.mapmaking.seed_planck,
+             niter=rec.niter, converged=rec.converged)
+
+
+def _harvest(cfg) -> int:
+    """Lanczos vectors recorded from the first solve: 4 per Ritz vector kept (the
+    smallest Ritz values need a Krylov space several times their number to converge),
+    at least 64, at most the iterations allowed."""
+    return max(2, min(cfg.mapmaking.maxiter, max(64, 4 * cfg.mapmaking.deflation)))
 
 
 def load_realizations(paths) -> dict:
@@ -115,10 +148,17 @@ def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:
     return load_realizations(paths)
 
 
+#: solver settings that change the cost of a realisation, not its maps (beyond the PCG
+#: tolerance): a folder may be continued with other values
+SOLVER_KEYS = ("batch", "checkpoint_every", "deflation")
+
+
 def _fingerprint(cfg) -> dict:
-    d = cfg.to_dict()
-    d.pop("analysis")
-    d.pop("output")
+    d = cfg.to_dict() if not isinstance(cfg, dict) else copy.deepcopy(cfg)
+    d.pop("analysis", None)
+    d.pop("output", None)
+    for key in SOLVER_KEYS:
+        d.get("mapmaking", {}).pop(key, None)
     return json.loads(json.dumps(d))
 
 
@@ -136,6 +176,7 @@ def check_output_folder(cfg, out):
         for (section, old), new in RENAMED.items():     # records of earlier versions
             if old in theirs.get(section, {}):
                 theirs[section][new] = theirs[section].pop(old)
+        theirs = _fingerprint(theirs)
         if theirs != mine:
             diff = sorted(_diff_keys(theirs, mine))
             raise ValueError(f"{out} holds a forecast of another configuration (differs in "

@@ -1,6 +1,20 @@
 """Map-making: PCG, preconditioner, external data, the spectral-imaging pipeline."""
-from .preconditioner import BLOCK_ENTRIES, BlockPreconditioner, block_diagonal, invert_blocks
+from .preconditioner import (
+    BLOCK_ENTRIES,
+    BandsPreconditioner,
+    BlockPreconditioner,
+    CoupledBlockPreconditioner,
+    block_diagonal,
+    coupled_block_diagonal,
+    coupled_diagonal,
+    coupled_entries,
+    coupled_to_full,
+    invert_blocks,
+    sum_coupled_groups,
+)
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 
-__all__ = ["BLOCK_ENTRIES", "BlockPreconditioner", "block_diagonal", "effective_frequency",
-           "effective_fwhm", "invert_blocks", "scalar_response"]
+__all__ = ["BLOCK_ENTRIES", "BandsPreconditioner", "BlockPreconditioner",
+           "CoupledBlockPreconditioner", "block_diagonal", "coupled_block_diagonal",
+           "coupled_diagonal", "coupled_entries", "coupled_to_full", "effective_frequency",
+           "effective_fwhm", "invert_blocks", "scalar_response", "sum_coupled_groups"]

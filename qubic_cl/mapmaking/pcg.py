@@ -70,7 +70,10 @@ def load_checkpoint(path: Path, keys=_STATE) -> dict:
             if missing:
                 raise InputFileError(f"checkpoint: {path} is not a PCG checkpoint (missing "
                                      f"arrays {', '.join(missing)}); {_RESTART}")
-            return {k: f[k] for k in keys}
+            state = {k: f[k] for k in keys}
+            # checkpoints written before the deflation existed: made without one
+            state["deflation"] = f["deflation"] if "deflation" in f.files else np.array("")
+            return state
     except InputFileError:
         raise
     # truncated or corrupt: BadZipFile (no central directory, bad CRC), EOFError, ValueError
@@ -97,7 +100,8 @@ def _check_state(path: Path, state: dict, b: np.ndarray):
 
 
 def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=None,
-        checkpoint=None, checkpoint_every: int = 10, progress=None) -> PCGResult:
+        checkpoint=None, checkpoint_every: int = 10, progress=None, deflation=None,
+        krylov=None) -> PCGResult:
     """Solve A x = b for symmetric positive (semi-)definite A.
 
     Parameters
@@ -108,6 +112,11 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
     callback : called as callback(iteration, x, residual) after every iteration.
     checkpoint : path of the state file (npz) or None; checkpoint_every : iterations.
     progress : optional tqdm-like object with ``update(n)`` and ``set_postfix``.
+    deflation : optional :class:`~qubic_cl.mapmaking.deflation.Deflation` (deflated PCG:
+        coarse initial correction, directions d ← P M r + β d). A checkpoint records its
+        fingerprint and refuses to resume with another one.
+    krylov : optional :class:`~qubic_cl.mapmaking.deflation.KrylovRecorder` collecting
+        the Lanczos vectors of this solve (for the deflation of later ones).
     """
     if not tol > 0:
         raise ValueError(f"tol: must be > 0 (got {tol})")
@@ -119,6 +128,7 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
     if bnorm == 0:
         return PCGResult(np.zeros_like(b), True, 0, [])
     fp = rhs_fingerprint(b)
+    dfp = deflation.fingerprint if deflation is not None else ""
     ckpt = Path(checkpoint) if checkpoint else None
     start, history, t_offset = 0, [], 0.0
     if ckpt is not None and ckpt.is_file():
@@ -127,28 +137,40 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
             raise ValueError(f"checkpoint: {ckpt} belongs to another problem (its "
                              "right-hand side differs); delete it or choose another path")
         _check_state(ckpt, f, b)
+        if str(f["deflation"]) != dfp:
+            raise ValueError(f"checkpoint: {ckpt} was made with another deflation space "
+                             f"({'none' if not str(f['deflation']) else 'a different one'});"
+                             " delete it or choose another path")
         x, r, d, delta = f["x"], f["r"], f["d"], float(f["delta"])
         start = int(f["iteration"])
         history = [dict(iteration=int(i), residual=float(e), time=float(t))
                    for i, e, t in zip(f["h_iter"], f["h_res"], f["h_time"])]
         t_offset = history[-1]["time"] if history else 0.0
         done = bool(f["converged"])
+        if krylov is not None:          # the Lanczos sequence must start at iteration 0
+            krylov.resumed, krylov = True, None
         if done or start >= maxiter:
             err = history[-1]["residual"] if history else np.linalg.norm(r) / bnorm
             return PCGResult(x, bool(err < tol), start, history, start)
     else:
         x = np.zeros_like(b) if x0 is None else np.array(x0, np.float64)
         r = b - A(x) if x0 is not None else b.copy()
+        if deflation is not None:
+            x, r = deflation.start(x, r)
         if np.linalg.norm(r) / bnorm < tol:
             return PCGResult(x, True, 0, [])
         d = M(r)
         delta = float(np.vdot(r, d))
+        if krylov is not None:
+            krylov.direction(d, delta)
+        if deflation is not None:
+            d = deflation.project(d)
 
     def save(it, converged):
         if ckpt is None:
             return
         _save(ckpt, x=x, r=r, d=d, delta=delta, iteration=it, fingerprint=np.array(fp),
-              converged=converged,
+              converged=converged, deflation=np.array(dfp),
               h_iter=np.array([h["iteration"] for h in history], int),
               h_res=np.array([h["residual"] for h in history], float),
               h_time=np.array([h["time"] for h in history], float))
@@ -161,6 +183,8 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
         alpha = delta / float(np.vdot(d, q))
         x += alpha * d
         r -= alpha * q
+        if deflation is not None:      # remove the rounding drift of Wᵀ r (0 in exact
+            x, r = deflation.start(x, r)   # arithmetic): no operator application
         it += 1
         err = float(np.linalg.norm(r) / bnorm)
         history.append(dict(iteration=it, residual=err, time=time.perf_counter() - t0))
@@ -171,9 +195,16 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
             progress.set_postfix(residual=f"{err:.2e}")
         if err < tol:
             converged = True
+            if krylov is not None:
+                krylov.coefficients(alpha, None)
             break
         s = M(r)
         delta_new = float(np.vdot(r, s))
+        if krylov is not None:
+            krylov.coefficients(alpha, delta_new / delta)
+            krylov.direction(s, delta_new)
+        if deflation is not None:
+            s = deflation.project(s)
         d = s + (delta_new / delta) * d
         delta = delta_new
         if ckpt is not None and it % checkpoint_every == 0:

@@ -29,11 +29,14 @@ _STATE = ("x", "r", "d", "delta", "iteration", "converged", "fingerprint", "h_it
 _RESTART = "delete it to restart the PCG from the beginning"
 
 
-def _load(path: Path, B: np.ndarray) -> dict:
+def _load(path: Path, B: np.ndarray, deflation: str) -> dict:
     state = load_checkpoint(path, _STATE)
     if str(state["fingerprint"]) != rhs_fingerprint(B):
         raise ValueError(f"checkpoint: {path} belongs to another problem (its right-hand "
                          "sides differ); delete it or choose another path")
+    if str(state["deflation"]) != deflation:
+        raise ValueError(f"checkpoint: {path} was made with another deflation space; "
+                         "delete it or choose another path")
     k = B.shape[0]
     for name in ("x", "r", "d"):
         if state[name].shape != B.shape:
@@ -47,7 +50,8 @@ def _load(path: Path, B: np.ndarray) -> dict:
 
 
 def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
-              checkpoint=None, checkpoint_every: int = 10, progress=None) -> list:
+              checkpoint=None, checkpoint_every: int = 10, progress=None,
+              deflation=None, krylov=None) -> list:
     """Solve A xᵢ = bᵢ, i = 0..k-1, together.
 
     Parameters
@@ -56,8 +60,9 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
         (m ≤ k: only the systems not yet converged are passed).
     B : (k, ...) right-hand sides, float64. M : callable r -> M r of ONE vector (applied
         to each system), None for the identity.
-    tol, maxiter, checkpoint, checkpoint_every, progress : as :func:`pcg` (``progress``
-        advances once per batched iteration).
+    tol, maxiter, checkpoint, checkpoint_every, progress, deflation : as :func:`pcg`
+        (``progress`` advances once per batched iteration; one deflation space serves
+        every system); krylov : as :func:`pcg`, recording the first system's solve.
 
     Returns the list of k :class:`PCGResult`, each as :func:`pcg` would return it.
     """
@@ -72,11 +77,12 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
     M = M if M is not None else (lambda r: r)
     bnorm = np.array([np.linalg.norm(b) for b in B])
     ckpt = Path(checkpoint) if checkpoint else None
+    dfp = deflation.fingerprint if deflation is not None else ""
     histories = [[] for _ in range(k)]
     start = np.zeros(k, int)
     t_offset = 0.0
     if ckpt is not None and ckpt.is_file():
-        s = _load(ckpt, B)
+        s = _load(ckpt, B, dfp)
         X, R, D = s["x"].copy(), s["r"].copy(), s["d"].copy()
         delta, iters = s["delta"].astype(float), s["iteration"].astype(int)
         done = s["converged"].astype(bool)
@@ -87,22 +93,34 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
                             for a, e, t in zip(s["h_iter"][sl], s["h_res"][sl],
                                                s["h_time"][sl])]
         start = iters.copy()
+        if krylov is not None:          # the Lanczos sequence must start at iteration 0
+            krylov.resumed, krylov = True, None
         t_offset = max((h[-1]["time"] for h in histories if h), default=0.0)
     else:
         X, R = np.zeros_like(B), B.copy()
         D = np.zeros_like(B)
         delta = np.zeros(k)
         iters = np.zeros(k, int)
-        done = (bnorm == 0) | (1.0 < tol)      # as pcg: x = 0 already solves these
+        done = bnorm == 0                      # as pcg: x = 0 solves these
+        if deflation is not None:
+            for i in np.flatnonzero(~done):
+                X[i], R[i] = deflation.start(X[i], R[i])
+        for i in np.flatnonzero(~done):
+            done[i] = np.linalg.norm(R[i]) / bnorm[i] < tol
         for i in np.flatnonzero(~done):
             D[i] = M(R[i])
             delta[i] = float(np.vdot(R[i], D[i]))
+            if krylov is not None and i == 0:
+                krylov.direction(D[i], delta[i])
+            if deflation is not None:
+                D[i] = deflation.project(D[i])
 
     def save():
         if ckpt is None:
             return
         flat = [h for hist in histories for h in hist]
         save_npz(ckpt, x=X, r=R, d=D, delta=delta, iteration=iters, converged=done,
+                 deflation=np.array(dfp),
                  fingerprint=np.array(rhs_fingerprint(B)),
                  h_iter=np.array([h["iteration"] for h in flat], int),
                  h_res=np.array([h["residual"] for h in flat], float),
@@ -121,14 +139,23 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
             alpha = delta[i] / float(np.vdot(D[i], q))
             X[i] += alpha * D[i]
             R[i] -= alpha * q
+            if deflation is not None:      # as pcg: the rounding drift of Wᵀ r
+                X[i], R[i] = deflation.start(X[i], R[i])
             iters[i] += 1
             err = float(np.linalg.norm(R[i]) / bnorm[i])
             histories[i].append(dict(iteration=int(iters[i]), residual=err, time=now))
             if err < tol:
                 done[i] = True
+                if krylov is not None and i == 0:
+                    krylov.coefficients(alpha, None)
                 continue
             s = M(R[i])
             delta_new = float(np.vdot(R[i], s))
+            if krylov is not None and i == 0:
+                krylov.coefficients(alpha, delta_new / delta[i])
+                krylov.direction(s, delta_new)
+            if deflation is not None:
+                s = deflation.project(s)
             D[i] = s + (delta_new / delta[i]) * D[i]
             delta[i] = delta_new
         nbatch += 1

@@ -53,12 +53,19 @@ from ..sky.model import foreground_sky
 from ..sky.seds import dust_sed
 from .external import external_data
 from .pcg import pcg
-from .preconditioner import BlockPreconditioner, block_diagonal
+from .preconditioner import (
+    BandsPreconditioner,
+    BlockPreconditioner,
+    CoupledBlockPreconditioner,
+    block_diagonal,
+    coupled_block_diagonal,
+    sum_coupled_groups,
+)
 from .problem import PixelSet, QubicBlock, SpectralImagingProblem
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 
-__all__ = ["Reconstruction", "System", "build_system", "estimate_memory", "reconstruct",
-           "reconstruct_batch", "batch_size"]
+__all__ = ["Reconstruction", "System", "batch_rhs", "build_system", "make_preconditioner",
+           "estimate_memory", "reconstruct", "reconstruct_batch", "batch_size"]
 
 
 @dataclass
@@ -146,10 +153,13 @@ class System:
     timings: dict
     #: {band: the TOD subtracted by the bandpass correction (ndet, nsamp) [W], or None}
     corrections: dict = field(default_factory=dict)
+    #: per block of ``problem``: its SubBands and its σ (ndet,) [W]
+    subbands: list = field(default_factory=list)
+    sigmas: list = field(default_factory=list)
 
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
-                progress: bool = True, log=print) -> Reconstruction:
+                progress: bool = True, log=print, recycle=None) -> Reconstruction:
     """Reconstruct the ``bands.nrec`` sub-band maps of every band.
 
     cfg : validated SimulationConfig (instrument, bands, noise, sky model for the
@@ -157,6 +167,8 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     nsamp) [W], sigma (ndet,) [W])}. true_maps : {band: (nrec, 3, npix)} if known
     (needed by ``fixed-outside``, used for residuals and the external data).
     checkpoint : path of the PCG state file (resumed if present).
+    recycle : optional :class:`~qubic_cl.mapmaking.deflation.Recycler`: the PCG is
+        deflated by its space if built, else this solve is recorded to build it.
     """
     from tqdm import tqdm
 
@@ -165,10 +177,13 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     problem, pixels, timings = sys_.problem, sys_.problem.pixels, sys_.timings
     t = time.perf_counter()
     bar = tqdm(total=m.maxiter, desc="PCG", unit="it", disable=not progress, leave=False)
+    defl, krylov = _recycled(recycle, sys_.b.shape)
     res = pcg(problem.A, sys_.b, sys_.M, tol=m.tol, maxiter=m.maxiter, checkpoint=checkpoint,
-              checkpoint_every=m.checkpoint_every, progress=bar)
+              checkpoint_every=m.checkpoint_every, progress=bar, deflation=defl,
+              krylov=krylov)
     bar.close()
     timings["pcg"] = time.perf_counter() - t
+    _build_recycled(recycle, krylov, problem, timings, log)
     log(f"  PCG: {res.niter} iterations, relative residual "
         f"{res.history[-1]['residual'] if res.history else 0:.2e}, "
         f"{'converged' if res.converged else 'NOT converged'} in {timings['pcg']:.1f} s")
@@ -192,8 +207,26 @@ def _batch_key(cfg) -> dict:
     return d
 
 
+def _recycled(recycle, shape):
+    """(deflation space or None, Krylov recorder or None) of a solve with ``recycle``."""
+    if recycle is None:
+        return None, None
+    defl = recycle.get(shape)
+    return defl, (recycle.recorder() if defl is None else None)
+
+
+def _build_recycled(recycle, krylov, problem, timings, log):
+    if krylov is None:
+        return
+    space = recycle.build(krylov, problem.A_batch)
+    if space is not None:
+        timings["deflation"] = recycle.build_seconds
+        log(f"  deflation space: {space.k} Ritz vectors of the first solve, "
+            f"built in {recycle.build_seconds:.1f} s")
+
+
 def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint=None,
-                      progress: bool = True, log=print) -> list:
+                      progress: bool = True, log=print, recycle=None) -> list:
     """Reconstruct k data sets that share one system matrix A, solved together.
 
     cfgs : k SimulationConfig that differ at most in their random seeds (noise.seed,
@@ -202,7 +235,8 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
     The k right-hand sides go through the batched operator (one kernel pass for all) and
     :func:`~qubic_cl.mapmaking.pcg_batch.pcg_batch`; each Reconstruction equals the one
     :func:`reconstruct` gives for that data set (bit for bit in float64). The estimator
-    ``fixed-outside`` is not batched.
+    ``fixed-outside`` is not batched. recycle : as :func:`reconstruct` (the first data
+    set's solve is the one recorded).
     """
     from tqdm import tqdm
 
@@ -233,6 +267,37 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
     m = cfgs[0].mapmaking
     problem, pixels, timings = sys_.problem, sys_.problem.pixels, dict(sys_.timings)
     t = time.perf_counter()
+    B, truths = batch_rhs(sys_, cfgs, tods_list, true_maps_list)
+    timings["rhs (batch)"] = time.perf_counter() - t
+    t = time.perf_counter()
+    bar = tqdm(total=m.maxiter, desc=f"PCG x{k}", unit="it", disable=not progress,
+               leave=False)
+    defl, krylov = _recycled(recycle, B.shape[1:])
+    results = pcg_batch(problem.A_batch, B, sys_.M, tol=m.tol, maxiter=m.maxiter,
+                        checkpoint=checkpoint, checkpoint_every=m.checkpoint_every,
+                        progress=bar, deflation=defl, krylov=krylov)
+    bar.close()
+    timings["pcg"] = time.perf_counter() - t
+    _build_recycled(recycle, krylov, problem, timings, log)
+    log(f"  PCG of {k} systems: {max(r.niter for r in results)} iterations, "
+        f"{sum(r.converged for r in results)} converged in {timings['pcg']:.1f} s")
+    unknown = pixels.mask()
+    out = []
+    for res, truth in zip(results, truths):
+        maps = pixels.unpack(res.x)
+        residuals = None if truth is None else np.where(unknown, maps - truth, 0.0)
+        out.append(Reconstruction(maps, sys_.nus, sys_.fwhm, sys_.bands, sys_.coverage,
+                                  sys_.seenpix, unknown, m.estimator, res.converged,
+                                  res.niter, res.history, truth, residuals, dict(timings)))
+    return out
+
+
+def batch_rhs(sys_: System, cfgs, tods_list, true_maps_list) -> tuple:
+    """(B (k, nmaps, 3, n), truths): the right-hand sides of k data sets that share the
+    system ``sys_`` (built by :func:`build_system` for the first of them; the arguments
+    as :func:`reconstruct_batch`, checked there), computed by one batched Hᵀ N⁻¹ pass, and
+    the true maps of each (None where not given)."""
+    problem = sys_.problem
     data, truths, ext = [], [], []
     for c, tods, true in zip(cfgs, tods_list, true_maps_list):
         per_band = []
@@ -246,27 +311,7 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
         truths.append(truth)
         if problem.ext_weight is not None:
             ext.append(_external(c, truth, sys_.bands, sys_.seenpix).maps)
-    B = problem.b_batch(data, ext if ext else None)
-    timings["rhs (batch)"] = time.perf_counter() - t
-    t = time.perf_counter()
-    bar = tqdm(total=m.maxiter, desc=f"PCG x{k}", unit="it", disable=not progress,
-               leave=False)
-    results = pcg_batch(problem.A_batch, B, sys_.M, tol=m.tol, maxiter=m.maxiter,
-                        checkpoint=checkpoint, checkpoint_every=m.checkpoint_every,
-                        progress=bar)
-    bar.close()
-    timings["pcg"] = time.perf_counter() - t
-    log(f"  PCG of {k} systems: {max(r.niter for r in results)} iterations, "
-        f"{sum(r.converged for r in results)} converged in {timings['pcg']:.1f} s")
-    unknown = pixels.mask()
-    out = []
-    for res, truth in zip(results, truths):
-        maps = pixels.unpack(res.x)
-        residuals = None if truth is None else np.where(unknown, maps - truth, 0.0)
-        out.append(Reconstruction(maps, sys_.nus, sys_.fwhm, sys_.bands, sys_.coverage,
-                                  sys_.seenpix, unknown, m.estimator, res.converged,
-                                  res.niter, res.history, truth, residuals, dict(timings)))
-    return out
+    return problem.b_batch(data, ext if ext else None), truths
 
 
 def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> System:
@@ -376,25 +421,55 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     b = problem.b()
     timings["coverage+rhs"] = time.perf_counter() - t
 
-    # --- preconditioner: inverse 3x3 blocks of the system's block diagonal ---------
+    # --- preconditioner -----------------------------------------------------------
     t = time.perf_counter()
-    M = None
-    if m.preconditioner:
-        blk = np.zeros((nmaps, pixels.npix, 6))
-        for block, acq, sb in zip(blocks, acqs, sbs):
-            bd = block_diagonal(acq, np.asarray(tods[acq.instrument.band][1], np.float64))
+    sigmas = [np.asarray(tods[band][1], np.float64) for band in cfg.bands.bands]
+    M = make_preconditioner(m.preconditioner, problem, sbs, sigmas)
+    timings["preconditioner"] = time.perf_counter() - t
+
+    return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings,
+                  corrections, sbs, sigmas)
+
+
+def make_preconditioner(kind: str, problem: SpectralImagingProblem, subbands, sigmas):
+    """The PCG preconditioner M (a callable on the unknowns (nmaps, 3, n)) or None.
+
+    kind : ``mapmaking.preconditioner``: ``coupled`` (per pixel, the inverse of the
+    (3 nrec)² block of Hᵀ N⁻¹ H coupling the nrec sub-band maps of a band, plus the
+    external weights on its diagonal), ``block`` (per map, the inverse 3×3 (I, Q, U)
+    blocks) or ``none``. subbands, sigmas : per block of ``problem``, its SubBands (the
+    groups, for the per-sub-frequency maps of the convolution) and σ (ndet,) [W].
+    Both are exact blocks of A; ``coupled`` equals ``block`` for nrec = 1 and captures
+    the near-degeneracy of the sub-bands at a pixel (their central peaks coincide), which
+    ``block`` leaves to the PCG (issue 11's comparison in validation/preconditioners.py).
+    """
+    if kind == "none":
+        return None
+    pixels, ext_w = problem.pixels, problem.ext_weight          # ext_w packed or None
+    if kind == "block":
+        blk = np.zeros((problem.nmaps, pixels.npix, 6))
+        for block, sb, sigma in zip(problem.blocks, subbands, sigmas):
+            bd = block_diagonal(block.acq, sigma)
             if block.conv is not None:        # per sub-frequency → sum over each group
                 bd = np.array([bd[sb.group == i].sum(axis=0) for i in range(sb.nrec)])
             blk[block.map_slice] = bd
         if ext_w is not None:                 # external weights on the II, QQ, UU entries
-            blk[..., 0] += ext_w[:, 0]
-            blk[..., 3] += ext_w[:, 1]
-            blk[..., 5] += ext_w[:, 2]
-        M = BlockPreconditioner(blk, pixels.pixels, stokes_axis=1).apply
-    timings["preconditioner"] = time.perf_counter() - t
-
-    return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings,
-                  corrections)
+            for e, i in ((0, 0), (3, 1), (5, 2)):
+                blk[:, pixels.pixels, e] += ext_w[:, i]
+        return BlockPreconditioner(blk, pixels.pixels, stokes_axis=1).apply
+    if kind != "coupled":
+        raise ValueError(f"mapmaking.preconditioner: must be one of coupled, block, none "
+                         f"(got {kind!r})")
+    parts = []
+    for block, sb, sigma in zip(problem.blocks, subbands, sigmas):
+        c = coupled_block_diagonal(block.acq, sigma, pixels.pixels)
+        if block.conv is not None:            # one map per sub-frequency → groups
+            c = sum_coupled_groups(c, sb.group, sb.nrec)
+        sl = block.map_slice
+        parts.append((sl, CoupledBlockPreconditioner(
+            c, pixels.pixels, sl.stop - sl.start,
+            diag_extra=None if ext_w is None else ext_w[sl])))
+    return BandsPreconditioner(parts).apply
 
 
 def _truth(cfg, true_maps, fwhm_rec):
@@ -423,7 +498,9 @@ def _external(cfg, truth, band_of_map, seenpix):
 def estimate_memory(cfg, nsamp: int) -> dict:
     """Memory [bytes] a reconstruction of ``cfg`` with ``nsamp`` samples needs, by part,
     before allocating anything (the TOD stay on the device; the PCG vectors, external
-    data and preconditioner blocks live on the host in float64)."""
+    data, preconditioner blocks and deflation space live on the host in float64; every
+    map-domain entry is bounded by the full sky, where the unknowns are the ~10 % of it the
+    peaks reach)."""
     from ..device import get_device, samples_per_item
     item = np.dtype(cfg.precision).itemsize
     per_item = samples_per_item(cfg.precision)
@@ -434,12 +511,19 @@ def estimate_memory(cfg, nsamp: int) -> dict:
     nsub_out = cfg.mapmaking.nsub_out or cfg.bands.nsub
     nmap_acq = nsub_out if cfg.mapmaking.convolution == "operator" else cfg.bands.nrec
     cu = get_device().compute_units
+    nrec = cfg.bands.nrec
+    if cfg.mapmaking.preconditioner == "coupled":    # upper triangle + inverse, per band
+        blocks = nbands * npix * (3 * nrec * (3 * nrec + 1) // 2 + (3 * nrec) ** 2) * 8
+    else:
+        blocks = nmaps * npix * 15 * 8
     return {
         "TOD on the device (data, model, N⁻¹ d)": nbands * 3 * ndet * nsamp_pad * item,
         "TOD on the host (float64)": nbands * ndet * nsamp * 8,
         "Hᵀ partial maps on the device": nbands * cu * nmap_acq * npix * 4 * 8,
         "PCG vectors, external data (host, float64)": 14 * nmaps * 3 * npix * 8,
-        "preconditioner blocks (host, float64)": nmaps * npix * 15 * 8,
+        "preconditioner blocks (host, float64)": blocks,
+        # W and A W of a Monte-Carlo (its first solve also records up to 4 per vector)
+        "deflation space (host, float64)": 2 * cfg.mapmaking.deflation * nmaps * 3 * npix * 8,
     }
 
 
@@ -459,7 +543,8 @@ def batch_size(cfg, nsamp: int, available: int | None = None) -> int:
     if available is None:
         return 1
     mem = estimate_memory(cfg, nsamp)
-    shared = mem["preconditioner blocks (host, float64)"]
+    shared = (mem["preconditioner blocks (host, float64)"]
+              + mem["deflation space (host, float64)"])
     per = sum(mem.values()) - shared + estimate(cfg)["memory"]["TOD (host, all bands)"]
     return int(max(1, min(MAX_AUTO_BATCH, (available // 2 - shared) // max(per, 1))))
 

@@ -75,3 +75,27 @@ def test_monte_carlo_files_do_not_depend_on_the_batch(tmp_path):
         assert not list((tmp_path / f"b{batch}").glob(".pcg_batch_*"))
     for a, b in zip(maps[1], maps[3]):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_monte_carlo_deflation_keeps_the_maps(tmp_path, precision):
+    """The deflated Monte-Carlo (Ritz vectors of realisation 0) gives the maps of the
+    plain one to far below the noise (the solver tolerance), in fewer iterations for the
+    later realisations; the deflation space is kept for a resumed run."""
+    res = {}
+    for nvec in (0, 8):
+        cfg = _cfg(precision=precision, bands=(150,), deflation=nvec, batch=2)
+        out = tmp_path / f"d{nvec}"
+        paths = run_noise_realizations(cfg, 3, out, progress=False, log=lambda *a: None)
+        res[nvec] = [np.load(p) for p in paths]
+    assert (tmp_path / "d8" / ".deflation_8.npz").is_file()
+    for k, (a, b) in enumerate(zip(res[0], res[8])):
+        assert a["converged"] and b["converged"]
+        seen = a["seenpix"]
+        noise = np.sqrt(np.mean(a["maps"][..., seen] ** 2, axis=-1))
+        diff = np.sqrt(np.mean((a["maps"] - b["maps"])[..., seen] ** 2, axis=-1))
+        assert np.all(diff < 1e-5 * noise), (k, diff / noise)
+        if k == 0:              # realisation 0 is the recorded, undeflated solve
+            assert np.array_equal(a["maps"], b["maps"])
+        else:
+            assert b["niter"] < a["niter"]
