@@ -3,12 +3,14 @@
 Prints one table, all rows measured in this run on the current OpenCL device:
 peak-evaluations per second (one evaluation = one detector × sample × sub-frequency ×
 kept peak) for 992 detectors × {1 000, 10 000} samples, nside 256, kmax 8,
-fraction {0.99, 1.0}, nsub {1, 4} (150 GHz band, trapezoid nodes), float32 and float64;
-the stored-matrix baseline (scipy CSR built by the NumPy twin, interleaved IQU columns,
+fraction {0.99, 1.0}, nsub {1, 4} (150 GHz band, trapezoid nodes), float32 and float64,
+random pointing; then the same for each scanning strategy (random, repeat with 3 HWP
+angles per direction, sweeping with 1 s samples) at fraction 0.99, nsub 1; the
+stored-matrix baseline (scipy CSR built by the NumPy twin, interleaved IQU columns,
 float32 values, one thread) with its build time and size; and the peak memory of
 processes applying H and Hᵀ at 10 000 and 100 000 samples, minus the TOD itself.
 
-    .venv/bin/python benchmarks/operator.py            # full table (~5 min on 2 cores)
+    .venv/bin/python benchmarks/operator.py            # full tables (several minutes on 2 cores)
     .venv/bin/python benchmarks/operator.py --quick    # 1 000 samples only
 """
 from __future__ import annotations
@@ -25,13 +27,26 @@ from _util import peak_rss
 from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquisition, sub_bands
 from qubic_cl.operators.acquisition import Acquisition
 from qubic_cl.operators.reference import reference_matrix
+from qubic_cl.scanning import repeat_pointing, sweeping_pointing
 
 NSIDE = 256
 
 
-def operator(nsamp, fraction, nsub, dtype):
+def pointing(strategy, nsamp):
+    """About nsamp samples of a scanning strategy: random directions; repeat (the paper's
+    runs: nsamp // 3 directions, each seen at 3 HWP angles); sweeping (1 s samples)."""
+    if strategy == "random":
+        return Pointing.random(nsamp, seed=1)
+    if strategy == "repeat":
+        return repeat_pointing(nsamp, 3, seed=1)
+    if strategy == "sweeping":
+        return sweeping_pointing(duration=nsamp / 3600)
+    raise ValueError(strategy)
+
+
+def operator(nsamp, fraction, nsub, dtype, strategy="random"):
     inst = QubicInstrument(150, kmax=8, fraction=fraction)
-    p = Pointing.random(nsamp, seed=1)
+    p = pointing(strategy, nsamp)
     if nsub == 1:
         return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype)
     return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype)
@@ -125,6 +140,20 @@ def main():
                           f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
                           f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
                     del H
+    print("\nby scanning strategy (fraction 0.99, nsub 1):")
+    head = (f"{'pointing':>9} {'nsamp':>6} {'dtype':>7} {'evals':>9} "
+            f"{'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6}")
+    print(head)
+    print("-" * len(head))
+    for nsamp in ((1000,) if args.quick else (1000, 10000)):
+        for strategy in ("random", "repeat", "sweeping"):
+            for dtype in (np.float32, np.float64):
+                H = operator(nsamp, 0.99, 1, dtype, strategy)
+                f, t = time_operator(H, 2 if nsamp > 1000 else 3)
+                print(f"{strategy:>9} {H.nsamp:>6} {np.dtype(dtype).name:>7} "
+                      f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
+                      f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
+                del H
     print("\nmemory (992 det, float32, fraction 0.99, nsub 1; peak RSS of a fresh process):")
     for nsamp in ((10000,) if args.quick else (10000, 100000)):
         out = subprocess.run([sys.executable, __file__, "--memory-child", str(nsamp)],

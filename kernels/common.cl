@@ -40,6 +40,42 @@ typedef float acc_t;
 typedef float4 acc4_t;
 #endif
 
+/* The helpers of the projections are always inlined (PoCL otherwise calls vec2pix as a
+ * function): with no branch inside them either (healpix.cl), the blocks that the
+ * projections evaluate together form one basic block, in which the compiler interleaves
+ * their long dependency chains. */
+#define QCL_INLINE inline __attribute__((always_inline))
+
+/* x86 (AVX-512) intrinsics: hardware gathers in the projections when the kernels are
+ * compiled for an AVX-512 CPU (PoCL); -DQCL_NO_X86=1 forces the portable code (tested). */
+#if defined(__AVX512F__) && !defined(QCL_NO_X86)
+#define QCL_X86 1
+#endif
+
+/* a·b + c on vectors: fused (one rounding) in float32, where it is faster; in float64
+ * the separate product and sum (FP_CONTRACT is off, see healpix.cl), so float64 keeps
+ * the arithmetic of healpix_cxx. */
+#ifdef QCL_DOUBLE
+#define QCL_MAD(a, b, c) ((a) * (b) + (c))
+#else
+#define QCL_MAD(a, b, c) fma((realv)(a), (realv)(b), (realv)(c))
+#endif
+
+/* any() of a lane mask (the sign bits of intv) as a tree of ORs ending in one test: PoCL
+ * compiles the built-in any() / all() on 16 lanes into a chain of 8 extract-and-branch
+ * steps (replacing them: forward 1.02×, H^T 1.08×). */
+QCL_INLINE int qcl_any(const intv m)
+{
+#ifdef QCL_DOUBLE
+    const int4 a = m.lo | m.hi;
+#else
+    const int8 h = m.lo | m.hi;
+    const int4 a = h.lo | h.hi;
+#endif
+    const int2 b = a.lo | a.hi;
+    return (b.x | b.y) < 0;
+}
+
 /* The host (qubic_cl/device.py) is the one source of the geometry constants:
  *   -DQCL_VW : samples per vector (must match the vector type above)
  *   -DQCL_NB : VW-sample vectors handled by one work-item of the projections */

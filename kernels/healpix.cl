@@ -7,8 +7,8 @@
 /* atan2(y, x) / (π/2), in [−2, 2]. In double precision the library atan2 (pixels
  * identical to healpy); in single precision a minimax odd polynomial of degree 15 on
  * the octant ratio (max error 1e-7 in these units, ~1 float32 ulp), about 30% faster
- * for the whole projection than PoCL's atan2. */
-inline realv qcl_atan2_quarter(const realv y, const realv x)
+ * for the whole projection than PoCL's atan2, evaluated with fused multiply-adds. */
+QCL_INLINE realv qcl_atan2_quarter(const realv y, const realv x)
 {
 #ifdef QCL_DOUBLE
     return atan2(y, x) * (real)0.6366197723675813430755;
@@ -17,13 +17,13 @@ inline realv qcl_atan2_quarter(const realv y, const realv x)
     const realv t = fmin(ax, ay) / fmax(ax, ay);
     const realv u = t * t;
     realv p = (realv)-0.00258115f;
-    p = p * u + 0.01391809f;
-    p = p * u - 0.03559438f;
-    p = p * u + 0.06138369f;
-    p = p * u - 0.08854487f;
-    p = p * u + 0.12698373f;
-    p = p * u - 0.21218448f;
-    p = p * u + 0.63661935f;
+    p = QCL_MAD(p, u, 0.01391809f);
+    p = QCL_MAD(p, u, -0.03559438f);
+    p = QCL_MAD(p, u, 0.06138369f);
+    p = QCL_MAD(p, u, -0.08854487f);
+    p = QCL_MAD(p, u, 0.12698373f);
+    p = QCL_MAD(p, u, -0.21218448f);
+    p = QCL_MAD(p, u, 0.63661935f);
     p *= t;
     p = select(p, 1.0f - p, ay > ax);
     p = select(p, 2.0f - p, x < 0.0f);
@@ -31,11 +31,13 @@ inline realv qcl_atan2_quarter(const realv y, const realv x)
 #endif
 }
 
-/* Pixel of the direction (x, y, z)·xl, with xl = 1/|v| (1 for unit vectors). Each region
- * (equatorial belt, polar caps, the |z| > 0.99 refinement) is evaluated only when a lane
- * of the vector needs it. */
-inline intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const realv y,
-                                    const realv z, const realv xl)
+/* Pixel of the direction (x, y, z)·xl, with xl = 1/|v| (1 for unit vectors). The
+ * equatorial belt and the polar caps are both evaluated for every vector and selected
+ * per lane (no branch: vectors of a patch often straddle |z| = 2/3, and one basic
+ * block lets the compiler interleave independent vectors); the costly |z| > 0.99
+ * refinement (two square roots and a division) only when a lane needs it. */
+QCL_INLINE intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const realv y,
+                                        const realv z, const realv xl)
 {
     const realv nz = z * xl;
     const realv za = fabs(nz);
@@ -48,9 +50,9 @@ inline intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const realv 
     const int nl4 = 4 * nside;
     const real rn = (real)nside;
     const intv eq = IMASK(za <= (real)(2.0 / 3.0));
-    intv pix = (intv)0;
+    intv pix;
 
-    if (any(eq)) {   /* equatorial region |z| <= 2/3 */
+    {   /* equatorial region |z| <= 2/3 */
         const int ncap = 2 * nside * (nside - 1);
         const realv temp1 = rn * ((real)0.5 + tt);
         const realv temp2 = rn * nz * (real)0.75;
@@ -62,11 +64,11 @@ inline intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const realv 
         const intv ip = (t1 >> 1) & (nl4 - 1);
         pix = ncap + (ir - 1) * nl4 + ip;
     }
-    if (!all(eq)) {  /* polar caps */
+    {   /* polar caps */
         const int npix = 12 * nside * nside;
         const realv tp = tt - floor(tt);
         realv tmp = rn * sqrt((real)3 * ((real)1 - za));
-        if (any(za > (real)0.99)) {
+        if (qcl_any(IMASK(za > (real)0.99))) {
             const realv sth = sqrt(x * x + y * y) * xl;
             tmp = select(tmp, rn * sth / sqrt(((real)1 + za) / (real)3), za > (real)0.99);
         }
@@ -83,13 +85,14 @@ inline intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const realv 
 }
 
 /* healpy.vec2pix semantics for any non-zero vector. */
-inline intv qcl_vec2pix_ring(const int nside, const realv x, const realv y, const realv z)
+QCL_INLINE intv qcl_vec2pix_ring(const int nside, const realv x, const realv y, const realv z)
 {
     return qcl_vec2pix_ring_scaled(nside, x, y, z, (real)1 / sqrt(x * x + y * y + z * z));
 }
 
 /* For unit vectors (rotated peak directions): no normalisation. */
-inline intv qcl_vec2pix_ring_unit(const int nside, const realv x, const realv y, const realv z)
+QCL_INLINE intv qcl_vec2pix_ring_unit(const int nside, const realv x, const realv y,
+                                      const realv z)
 {
     return qcl_vec2pix_ring_scaled(nside, x, y, z, (realv)1);
 }

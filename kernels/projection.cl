@@ -21,6 +21,7 @@
  *   freq_par (nfreq, 2)       λ_j/d_h, 1/(2σ_j²)
  *   freq_map (nfreq)          index of the input map seen by sub-frequency j
  *   maps     (nmap, npix, 4)  interleaved I, Q, U, 0 (one aligned 16/32-byte load per pixel)
+ *   pk_table (npeak, QCL_PK_STRIDE)  the time-independent part of each peak (make_peaks)
  *   H^T accumulates into (nmap, npix_acc, 4) maps of acc_t (4th component unused) over the
  *   RING pixel window [pix0, pix0 + npix_acc) that the peaks can reach (host-computed).
  */
@@ -32,7 +33,7 @@
     __global const int *restrict pk_start, __global const int *restrict pk_code,   \
     __global const real *restrict freq_par, __global const int *restrict freq_map, \
     const int nfreq, const int kmax, const real cos_a, const real sin_a,           \
-    const int nside, const int npix
+    const int nside, const int npix, __global const real *restrict pk_table
 
 /* Everything about one peak of one detector at one sub-frequency that does not depend
  * on time: its direction and local basis in the instrument frame and its value. */
@@ -70,26 +71,126 @@ inline qcl_peak qcl_make_peak(const int code, const int kmax, const real cos_a,
     return pk;
 }
 
-/* Pixel and HWP-rotated polarization response of one peak for VW samples. */
-#define QCL_PEAK_SAMPLES(pk)                                                          \
-    const realv xg = r00 * pk.ex + r10 * pk.ey + r20 * pk.ez;                         \
-    const realv yg = r01 * pk.ex + r11 * pk.ey + r21 * pk.ez;                         \
-    const realv zg = r02 * pk.ex + r12 * pk.ey + r22 * pk.ez;                         \
-    const intv pix = qcl_vec2pix_ring_unit(nside, xg, yg, zg);                             \
-    const realv A = r02 * pk.phx + r12 * pk.phy;                                      \
-    const realv B = r02 * pk.thx + r12 * pk.thy + r22 * pk.thz;                       \
-    const realv n2 = A * A + B * B;                                                   \
-    const realv inv = select((realv)0, (real)1 / n2, n2 > (real)0);            \
-    const realv c2 = select((realv)1, (B * B - A * A) * inv, n2 > (real)0);    \
-    const realv s2 = (real)2 * A * B * inv;                                           \
-    const realv cc = c2 * c4 - s2 * s4;                                               \
-    const realv ss = s2 * c4 + c2 * s4;
+/* The time-independent part of every kept peak, computed once per acquisition by
+ * make_peaks (qcl_make_peak on the device, so the same bits as computing it in the
+ * projections) instead of once per peak and work-item (asin, exp, two square roots and
+ * divisions: ~8% of the forward's profile): pk_table (npeak, QCL_PK_STRIDE) rows
+ * ex ey ez thx thy thz phx phy val, indexed like pk_code. */
+#define QCL_PK_STRIDE 12
 
-/* Gather I, Q, U of VW pixels from a (npix, 4) map. float32: 16 vector loads then
- * shuffles (8% faster on PoCL/AVX-512 than going through private arrays, which costs
- * store-forwarding stalls); float64: through private arrays (faster there). */
+__kernel void make_peaks(__global const real *restrict det_n, const int ndet,
+                         __global const real *restrict weight,
+                         __global const int *restrict pk_start,
+                         __global const int *restrict pk_code,
+                         __global const real *restrict freq_par, const int nfreq,
+                         const int kmax, const real cos_a, const real sin_a,
+                         __global real *restrict table)
+{
+    const int d = get_global_id(0);
+    if (d >= ndet) return;
+    const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
+    for (int j = 0; j < nfreq; ++j) {
+        const real w = weight[d * nfreq + j];
+        const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
+        const int pstop = pk_start[d * nfreq + j + 1];
+        for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
+            const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
+                                              lam, inv2s2, w);
+            __global real *e = table + (size_t)QCL_PK_STRIDE * p;
+            e[0] = pk.ex; e[1] = pk.ey; e[2] = pk.ez;
+            e[3] = pk.thx; e[4] = pk.thy; e[5] = pk.thz;
+            e[6] = pk.phx; e[7] = pk.phy; e[8] = pk.val;
+            e[9] = 0; e[10] = 0; e[11] = 0;
+        }
+    }
+}
+
+QCL_INLINE qcl_peak qcl_load_peak(__global const real *restrict table, const int p)
+{
+    __global const real *e = table + (size_t)QCL_PK_STRIDE * p;
+    qcl_peak pk;
+    pk.ex = e[0]; pk.ey = e[1]; pk.ez = e[2];
+    pk.thx = e[3]; pk.thy = e[4]; pk.thz = e[5];
+    pk.phx = e[6]; pk.phy = e[7]; pk.val = e[8];
+    return pk;
+}
+
+/* R_t and the HWP terms of VW consecutive samples. */
+typedef struct {
+    realv r00, r01, r02, r10, r11, r12, r20, r21, r22, c4, s4;
+} qcl_rot;
+
+QCL_INLINE qcl_rot qcl_load_rot(__global const real *restrict rot, const int nsamp_pad,
+                                const int t0)
+{
+    qcl_rot R;
+    R.r00 = vloadv(0, rot + 0 * nsamp_pad + t0);
+    R.r01 = vloadv(0, rot + 1 * nsamp_pad + t0);
+    R.r02 = vloadv(0, rot + 2 * nsamp_pad + t0);
+    R.r10 = vloadv(0, rot + 3 * nsamp_pad + t0);
+    R.r11 = vloadv(0, rot + 4 * nsamp_pad + t0);
+    R.r12 = vloadv(0, rot + 5 * nsamp_pad + t0);
+    R.r20 = vloadv(0, rot + 6 * nsamp_pad + t0);
+    R.r21 = vloadv(0, rot + 7 * nsamp_pad + t0);
+    R.r22 = vloadv(0, rot + 8 * nsamp_pad + t0);
+    R.c4 = vloadv(0, rot + 9 * nsamp_pad + t0);
+    R.s4 = vloadv(0, rot + 10 * nsamp_pad + t0);
+    return R;
+}
+
+/* Pixel and HWP-rotated polarization response (cos, sin of 2ψ + 4θ_hwp) of one peak
+ * for VW samples. float32 fuses the products and sums (QCL_MAD); float64 keeps the
+ * separate products and sums of the earlier kernels, bit for bit. */
+typedef struct {
+    intv pix;
+    realv cc, ss;
+} qcl_resp;
+
+QCL_INLINE qcl_resp qcl_respond(const realv r00, const realv r01, const realv r02,
+                                const realv r10, const realv r11, const realv r12,
+                                const realv r20, const realv r21, const realv r22,
+                                const realv c4, const realv s4, const qcl_peak pk,
+                                const int nside)
+{
+    qcl_resp r;
+    const realv xg = QCL_MAD(r20, pk.ez, QCL_MAD(r10, pk.ey, r00 * pk.ex));
+    const realv yg = QCL_MAD(r21, pk.ez, QCL_MAD(r11, pk.ey, r01 * pk.ex));
+    const realv zg = QCL_MAD(r22, pk.ez, QCL_MAD(r12, pk.ey, r02 * pk.ex));
+    r.pix = qcl_vec2pix_ring_unit(nside, xg, yg, zg);
+    const realv A = QCL_MAD(r12, pk.phy, r02 * pk.phx);
+    const realv B = QCL_MAD(r22, pk.thz, QCL_MAD(r12, pk.thy, r02 * pk.thx));
+    const realv n2 = QCL_MAD(B, B, A * A);
+    const realv inv = select((realv)0, (real)1 / n2, n2 > (real)0);
+    const realv c2 = select((realv)1, QCL_MAD(B, B, -(A * A)) * inv, n2 > (real)0);
+    const realv s2 = (real)2 * A * B * inv;
+    r.cc = QCL_MAD(c2, c4, -(s2 * s4));
+    r.ss = QCL_MAD(c2, s4, s2 * c4);
+    return r;
+}
+
+QCL_INLINE qcl_resp qcl_respond_rot(const qcl_rot R, const qcl_peak pk, const int nside)
+{
+    return qcl_respond(R.r00, R.r01, R.r02, R.r10, R.r11, R.r12, R.r20, R.r21, R.r22,
+                       R.c4, R.s4, pk, nside);
+}
+
+/* The response as named values pix, cc, ss, after QCL_LOAD_ROTATION (the form the
+ * preconditioner kernels use). */
+#define QCL_PEAK_SAMPLES(pk)                                                          \
+    const qcl_resp qcl_resp_ = qcl_respond(r00, r01, r02, r10, r11, r12, r20, r21,   \
+                                           r22, c4, s4, (pk), nside);                 \
+    const intv pix = qcl_resp_.pix;                                                   \
+    const realv cc = qcl_resp_.cc, ss = qcl_resp_.ss;
+
+/* Gather I, Q, U of VW pixels from a (npix, 4) map (`pix` in units of 4 reals).
+ * AVX-512: three hardware gathers (1.3× the whole forward in float32, 1.2× in float64),
+ * when the element offsets 4·pix fit their 32-bit lanes (`gather_ok`, from the host's
+ * sizes); otherwise, and without AVX-512: float32, 16 vector loads then shuffles (8%
+ * faster on PoCL/AVX-512 than going through private arrays, which costs store-forwarding
+ * stalls); float64, through private arrays (faster there). The values are the same
+ * bits either way. */
 #ifdef QCL_DOUBLE
-#define QCL_GATHER_IQU(m, pix, I, Q, U)                                       \
+#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                              \
     {                                                                         \
         int pa_[VW];                                                          \
         real i_[VW], q_[VW], u_[VW];                                          \
@@ -101,7 +202,7 @@ inline qcl_peak qcl_make_peak(const int code, const int kmax, const real cos_a,
         I = vloadv(0, i_); Q = vloadv(0, q_); U = vloadv(0, u_);              \
     }
 #else
-#define QCL_GATHER_IQU(m, pix, I, Q, U)                                                  \
+#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
     {                                                                                    \
         const real4 g0 = vload4(pix.s0, m), g1 = vload4(pix.s1, m);                      \
         const real4 g2 = vload4(pix.s2, m), g3 = vload4(pix.s3, m);                      \
@@ -120,6 +221,27 @@ inline qcl_peak qcl_make_peak(const int code, const int kmax, const real cos_a,
     }
 #endif
 
+#ifdef QCL_X86
+#ifdef QCL_DOUBLE
+#define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv8df((realv)0, (m), (i4), (uchar)0xff, 8)
+#else
+#define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv16sf((realv)0, (m), (i4), (ushort)0xffff, 4)
+#endif
+#define QCL_GATHER_IQU(m, pix, I, Q, U, gather_ok)                            \
+    if (gather_ok) {                                                          \
+        const intv i4_ = (pix) * 4;                                           \
+        I = QCL_GATHER1((m), i4_);                                            \
+        Q = QCL_GATHER1((m) + 1, i4_);                                        \
+        U = QCL_GATHER1((m) + 2, i4_);                                        \
+    } else QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)
+#else
+#define QCL_GATHER_IQU(m, pix, I, Q, U, gather_ok) QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)
+#endif
+
+/* out + val (I + Q cc + U ss), the forward's sum over peaks (fused in float32). */
+#define QCL_FORWARD_TERM(out, val, I, Q, U, r) \
+    QCL_MAD((val), QCL_MAD((U), (r).ss, QCL_MAD((Q), (r).cc, (I))), (out))
+
 #define QCL_LOAD_ROTATION(t0)                                          \
     const realv r00 = vloadv(0, rot + 0 * nsamp_pad + (t0));           \
     const realv r01 = vloadv(0, rot + 1 * nsamp_pad + (t0));           \
@@ -133,8 +255,18 @@ inline qcl_peak qcl_make_peak(const int code, const int kmax, const real cos_a,
     const realv c4 = vloadv(0, rot + 9 * nsamp_pad + (t0));            \
     const realv s4 = vloadv(0, rot + 10 * nsamp_pad + (t0));
 
+/* Sample blocks evaluated together by the projections: QCL_IL independent vectors in one
+ * basic block let the compiler interleave their long dependency chains (rotation, atan2,
+ * pixel, gather); measured on PoCL/AVX-512, float32 forward, against one block at a
+ * time: 2 blocks 1.2×, 4 blocks with the block loop unrolled 1.45× (8: no better). */
+#define QCL_IL 4
+#if QCL_NB % QCL_IL
+#error "QCL_NB must be a multiple of QCL_IL"
+#endif
+
 /* H: maps -> TOD. One work-item per (detector, QCL_NB blocks of VW samples): the
- * per-peak set-up (direction, basis, primary beam) is shared by QCL_NB·VW samples. */
+ * per-peak set-up (a row of pk_table) is shared by QCL_NB·VW samples, the blocks go by
+ * QCL_IL; every sample's sum over peaks keeps its order. */
 __kernel void project_forward(QCL_PEAK_ARGS,
                               __global const real *restrict maps,
                               __global real *restrict tod)
@@ -144,24 +276,27 @@ __kernel void project_forward(QCL_PEAK_ARGS,
     const int d = gid / nchunk;
     if (d >= ndet) return;
     const int tc = (gid - d * nchunk) * VW * QCL_NB;
-    const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
+    const int gather_ok = (long)npix * 4 <= INT_MAX;
     realv out[QCL_NB];
     for (int b = 0; b < QCL_NB; ++b) out[b] = (realv)0;
     for (int j = 0; j < nfreq; ++j) {
-        const real w = weight[d * nfreq + j];
-        const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
         __global const real *m = maps + (size_t)freq_map[j] * npix * 4;
         const int pstop = pk_start[d * nfreq + j + 1];
         for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
-            const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                              lam, inv2s2, w);
-            for (int b = 0; b < QCL_NB; ++b) {
-                const int t0 = tc + b * VW;
-                QCL_LOAD_ROTATION(t0)
-                QCL_PEAK_SAMPLES(pk)
-                realv mI, mQ, mU;
-                QCL_GATHER_IQU(m, pix, mI, mQ, mU)
-                out[b] += pk.val * (mI + mQ * cc + mU * ss);
+            const qcl_peak pk = qcl_load_peak(pk_table, p);
+#pragma unroll
+            for (int b = 0; b < QCL_NB; b += QCL_IL) {
+                qcl_resp r[QCL_IL];
+#pragma unroll
+                for (int u = 0; u < QCL_IL; ++u)
+                    r[u] = qcl_respond_rot(qcl_load_rot(rot, nsamp_pad, tc + (b + u) * VW), pk,
+                                           nside);
+#pragma unroll
+                for (int u = 0; u < QCL_IL; ++u) {
+                    realv I, Q, U;
+                    QCL_GATHER_IQU(m, r[u].pix, I, Q, U, gather_ok)
+                    out[b + u] = QCL_FORWARD_TERM(out[b + u], pk.val, I, Q, U, r[u]);
+                }
             }
         }
     }
@@ -191,51 +326,111 @@ inline void qcl_atomic_add(volatile __global acc_t *p, const acc_t v)
 }
 #endif
 
+#ifdef QCL_ACC_DOUBLE
+typedef double8 acc8_t;
+#define convert_acc8 convert_double8
+#else
+typedef float8 acc8_t;
+#define convert_acc8 convert_float8
+#endif
+
+/* m[(pix - pix0)·kc + c] += (wt, wq, wu, 0) for the VW lanes in order (acc4_t entries),
+ * the H^T scatter. With every lane inside the window and no atomics: the lanes are
+ * converted to acc_t as whole vectors and added by an unrolled sequence of vector
+ * read-modify-writes (no per-lane branch); the lanes' offsets reach the integer
+ * registers through memory (a volatile copy, then scalar loads) rather than by vector
+ * extracts, which would compete with the transposing shuffles for the shuffle port (H^T
+ * 1.09× faster). Otherwise lane by lane. The same sums in the same order either way. */
+#define QCL_ACC1(L, O, I8, Q8, U8)                                                  \
+    {                                                                               \
+        __global acc_t *mp_ = m + 4 * ((size_t)ka_[(O) + 0x##L] * kc + c);          \
+        vstore4(vload4(0, mp_) + (acc4_t)((I8).s##L, (Q8).s##L, (U8).s##L, 0), 0, mp_); \
+    }
+#define QCL_ACC8(O, I8, Q8, U8)                                                     \
+    QCL_ACC1(0, O, I8, Q8, U8) QCL_ACC1(1, O, I8, Q8, U8)                          \
+    QCL_ACC1(2, O, I8, Q8, U8) QCL_ACC1(3, O, I8, Q8, U8)                          \
+    QCL_ACC1(4, O, I8, Q8, U8) QCL_ACC1(5, O, I8, Q8, U8)                          \
+    QCL_ACC1(6, O, I8, Q8, U8) QCL_ACC1(7, O, I8, Q8, U8)
+
+QCL_INLINE void qcl_scatter_iqu(__global acc_t *restrict m, const int kc, const int c,
+                                const intv pix, const int pix0, const int npix_acc,
+                                const realv wt, const realv wq, const realv wu,
+                                const int atomic)
+{
+    const intv k = pix - pix0;
+    if (!atomic && !qcl_any((k < 0) | (k >= npix_acc))) {
+        __attribute__((aligned(4 * VW))) volatile int ka_[VW];
+        *((volatile intv *)ka_) = k;
+#ifdef QCL_DOUBLE
+        QCL_ACC8(0, wt, wq, wu)
+#else
+        const acc8_t i0 = convert_acc8(wt.lo), q0 = convert_acc8(wq.lo),
+                     u0 = convert_acc8(wu.lo);
+        const acc8_t i1 = convert_acc8(wt.hi), q1 = convert_acc8(wq.hi),
+                     u1 = convert_acc8(wu.hi);
+        QCL_ACC8(0, i0, q0, u0)
+        QCL_ACC8(8, i1, q1, u1)
+#endif
+        return;
+    }
+    int pa[VW];
+    real iv[VW], qv[VW], uv[VW];
+    vstorev(pix, 0, pa);
+    vstorev(wt, 0, iv);
+    vstorev(wq, 0, qv);
+    vstorev(wu, 0, uv);
+    for (int l = 0; l < VW; ++l) {
+        const unsigned int ip = (unsigned int)(pa[l] - pix0);
+        if (ip >= (unsigned int)npix_acc) continue;   /* cannot happen: guard */
+        __global acc_t *mp = m + 4 * ((size_t)ip * kc + c);
+        if (atomic) {
+            qcl_atomic_add(mp, iv[l]);
+            qcl_atomic_add(mp + 1, qv[l]);
+            qcl_atomic_add(mp + 2, uv[l]);
+        } else {
+            vstore4(vload4(0, mp) + (acc4_t)(iv[l], qv[l], uv[l], 0), 0, mp);
+        }
+    }
+}
+
 /* Accumulate val·tod·(1, cos, sin) of the work items [start, stop) into the map `acc`
- * (nmap, npix, 4). An item is (detector, QCL_NB blocks of VW samples), as in the forward. */
-inline void qcl_transpose_items(QCL_PEAK_ARGS, __global const real *restrict tod,
-                                const long start, const long stop,
-                                __global acc_t *restrict acc, const int pix0,
-                                const int npix_acc, const int atomic)
+ * (nmap, npix, 4). An item is (detector, QCL_NB blocks of VW samples), as in the forward,
+ * with its blocks by QCL_IL likewise (all-zero blocks, the padding, are skipped); the
+ * scatters keep the block order. */
+QCL_INLINE void qcl_transpose_items(QCL_PEAK_ARGS, __global const real *restrict tod,
+                                    const long start, const long stop,
+                                    __global acc_t *restrict acc, const int pix0,
+                                    const int npix_acc, const int atomic)
 {
     const int nchunk = nsamp_pad / (VW * QCL_NB);
+    const int kc = 1, c = 0;
     for (long it = start; it < stop; ++it) {
         const int d = (int)(it / nchunk);
         const int tc = (int)(it - (long)d * nchunk) * VW * QCL_NB;
         __global const real *td = tod + (size_t)d * nsamp_pad + tc;
-        const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
+        uint live = 0;                   /* bit b: block b has a non-zero sample */
+        for (int b = 0; b < QCL_NB; ++b)
+            live |= (uint)qcl_any(IMASK(vloadv(b, td) != (real)0)) << b;
+        if (!live) continue;
         for (int j = 0; j < nfreq; ++j) {
-            const real w = weight[d * nfreq + j];
-            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
             __global acc_t *m = acc + (size_t)freq_map[j] * npix_acc * 4;
             const int pstop = pk_start[d * nfreq + j + 1];
             for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
-                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                                  lam, inv2s2, w);
-                for (int b = 0; b < QCL_NB; ++b) {
-                    const realv t = vloadv(b, td);
-                    if (all(t == (real)0)) continue;   /* padding: adds only zeros */
-                    const int t0 = tc + b * VW;
-                    QCL_LOAD_ROTATION(t0)
-                    QCL_PEAK_SAMPLES(pk)
-                    const realv wt = pk.val * t;
-                    int pa[VW];
-                    real iv[VW], qv[VW], uv[VW];
-                    vstorev(pix, 0, pa);
-                    vstorev(wt, 0, iv);
-                    vstorev(wt * cc, 0, qv);
-                    vstorev(wt * ss, 0, uv);
-                    for (int l = 0; l < VW; ++l) {
-                        const unsigned int k = (unsigned int)(pa[l] - pix0);
-                        if (k >= (unsigned int)npix_acc) continue;   /* cannot happen: guard */
-                        __global acc_t *mp = m + 4 * (size_t)k;
-                        if (atomic) {
-                            qcl_atomic_add(mp, iv[l]);
-                            qcl_atomic_add(mp + 1, qv[l]);
-                            qcl_atomic_add(mp + 2, uv[l]);
-                        } else {
-                            vstore4(vload4(0, mp) + (acc4_t)(iv[l], qv[l], uv[l], 0), 0, mp);
-                        }
+                const qcl_peak pk = qcl_load_peak(pk_table, p);
+#pragma unroll
+                for (int b = 0; b < QCL_NB; b += QCL_IL) {
+                    if (!((live >> b) & ((1u << QCL_IL) - 1))) continue;   /* padding */
+                    qcl_resp r[QCL_IL];
+#pragma unroll
+                    for (int u = 0; u < QCL_IL; ++u)
+                        r[u] = qcl_respond_rot(qcl_load_rot(rot, nsamp_pad, tc + (b + u) * VW),
+                                               pk, nside);
+#pragma unroll
+                    for (int u = 0; u < QCL_IL; ++u) {
+                        if (!((live >> (b + u)) & 1u)) continue;
+                        const realv wt = pk.val * vloadv(b + u, td);
+                        qcl_scatter_iqu(m, kc, c, r[u].pix, pix0, npix_acc, wt, wt * r[u].cc,
+                                        wt * r[u].ss, atomic);
                     }
                 }
             }
@@ -243,10 +438,11 @@ inline void qcl_transpose_items(QCL_PEAK_ARGS, __global const real *restrict tod
     }
 }
 
-/* Deterministic H^T, first pass: work-item q of Q accumulates, in a fixed sequential
- * order, the contiguous share q of all work items into its own partial map
+/* Deterministic H^T, first pass: work-item q of Q zeroes its own partial map
  * partials[q] (nmap, npix_acc, 4), covering the pixels [pix0, pix0 + npix_acc) that the
- * peaks can reach. Launch with global size Q and local size 1. */
+ * peaks can reach (faster on PoCL than pyopencl's Array.fill), then accumulates into it,
+ * in a fixed sequential order, the contiguous share q of all work items. Launch with
+ * global size Q and local size 1. */
 __kernel void project_transpose_partial(QCL_PEAK_ARGS,
                                         __global const real *restrict tod,
                                         __global acc_t *restrict partials,
@@ -254,10 +450,12 @@ __kernel void project_transpose_partial(QCL_PEAK_ARGS,
 {
     const long q = get_global_id(0), nq = get_global_size(0);
     const long nitems = (long)ndet * (nsamp_pad / (VW * QCL_NB));
+    const size_t n4 = (size_t)nmap * npix_acc;
+    __global acc_t *part = partials + (size_t)q * n4 * 4;
+    for (size_t i = 0; i < n4; ++i) vstore4((acc4_t)0, i, part);
     qcl_transpose_items(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code, freq_par,
-                        freq_map, nfreq, kmax, cos_a, sin_a, nside, npix, tod,
-                        q * nitems / nq, (q + 1) * nitems / nq,
-                        partials + (size_t)q * nmap * npix_acc * 4, pix0, npix_acc, 0);
+                        freq_map, nfreq, kmax, cos_a, sin_a, nside, npix, pk_table, tod,
+                        q * nitems / nq, (q + 1) * nitems / nq, part, pix0, npix_acc, 0);
 }
 
 /* Deterministic H^T, second pass: out[i] = Σ_q partials[q][i] in the order q = 0..Q-1. */
@@ -281,7 +479,7 @@ __kernel void project_transpose_atomic(QCL_PEAK_ARGS,
     const long it = get_global_id(0);
     if (it >= (long)ndet * (nsamp_pad / (VW * QCL_NB))) return;
     qcl_transpose_items(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code, freq_par,
-                        freq_map, nfreq, kmax, cos_a, sin_a, nside, npix, tod, it, it + 1,
+                        freq_map, nfreq, kmax, cos_a, sin_a, nside, npix, pk_table, tod, it, it + 1,
                         acc, pix0, npix_acc, 1);
 }
 
@@ -328,31 +526,34 @@ __kernel void project_forward_batch(QCL_PEAK_ARGS,
     if (d >= ndet) return;
     const int tc = (gid - d * nchunk) * VW * QCL_NB;
     const size_t cstride = (size_t)ndet * nsamp_pad;
+    const int gather_ok = (long)npix * k * 4 <= INT_MAX;
     __global real *td = tod + (size_t)d * nsamp_pad + tc;
-    const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
     for (int c = 0; c < k; ++c)
         for (int b = 0; b < QCL_NB; ++b) vstorev((realv)0, b, td + c * cstride);
     for (int j = 0; j < nfreq; ++j) {
-        const real w = weight[d * nfreq + j];
-        const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
         __global const real *m = maps + (size_t)freq_map[j] * npix * k * 4;
         const int pstop = pk_start[d * nfreq + j + 1];
         for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
-            const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                              lam, inv2s2, w);
-            for (int b = 0; b < QCL_NB; ++b) {
-                const int t0 = tc + b * VW;
-                QCL_LOAD_ROTATION(t0)
-                QCL_PEAK_SAMPLES(pk)
-                const intv pixk = pix * k;            /* (pixel, column 0) in float4s */
+            const qcl_peak pk = qcl_load_peak(pk_table, p);
+#pragma unroll
+            for (int b = 0; b < QCL_NB; b += QCL_IL) {
+                qcl_resp r[QCL_IL];
+#pragma unroll
+                for (int u = 0; u < QCL_IL; ++u) {
+                    r[u] = qcl_respond_rot(qcl_load_rot(rot, nsamp_pad, tc + (b + u) * VW), pk,
+                                           nside);
+                    r[u].pix *= k;                       /* (pixel, column 0) in float4s */
+                }
                 for (int c = 0; c < k; ++c) {
                     __global const real *mc = m + 4 * c;
-                    realv mI, mQ, mU;
-                    QCL_GATHER_IQU(mc, pixk, mI, mQ, mU)
                     __global real *tp = td + c * cstride;
-                    realv o = vloadv(b, tp);
-                    o += pk.val * (mI + mQ * cc + mU * ss);
-                    vstorev(o, b, tp);
+#pragma unroll
+                    for (int u = 0; u < QCL_IL; ++u) {
+                        realv I, Q, U;
+                        QCL_GATHER_IQU(mc, r[u].pix, I, Q, U, gather_ok)
+                        vstorev(QCL_FORWARD_TERM(vloadv(b + u, tp), pk.val, I, Q, U, r[u]),
+                                b + u, tp);
+                    }
                 }
             }
         }
@@ -361,11 +562,11 @@ __kernel void project_forward_batch(QCL_PEAK_ARGS,
 
 /* qcl_transpose_items on k columns: columns [c0, c0 + kc) of tod (k, ndet, nsamp_pad)
  * accumulate into acc (nmap, npix_acc, kc, 4). */
-inline void qcl_transpose_items_batch(QCL_PEAK_ARGS, __global const real *restrict tod,
-                                      const int c0, const int kc,
-                                      const long start, const long stop,
-                                      __global acc_t *restrict acc, const int pix0,
-                                      const int npix_acc, const int atomic)
+QCL_INLINE void qcl_transpose_items_batch(QCL_PEAK_ARGS, __global const real *restrict tod,
+                                          const int c0, const int kc,
+                                          const long start, const long stop,
+                                          __global acc_t *restrict acc, const int pix0,
+                                          const int npix_acc, const int atomic)
 {
     const int nchunk = nsamp_pad / (VW * QCL_NB);
     const size_t cstride = (size_t)ndet * nsamp_pad;
@@ -373,47 +574,30 @@ inline void qcl_transpose_items_batch(QCL_PEAK_ARGS, __global const real *restri
         const int d = (int)(it / nchunk);
         const int tc = (int)(it - (long)d * nchunk) * VW * QCL_NB;
         __global const real *td = tod + (size_t)c0 * cstride + (size_t)d * nsamp_pad + tc;
-        const real nx = det_n[2 * d], ny = det_n[2 * d + 1];
         for (int j = 0; j < nfreq; ++j) {
-            const real w = weight[d * nfreq + j];
-            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
             __global acc_t *m = acc + (size_t)freq_map[j] * npix_acc * kc * 4;
             const int pstop = pk_start[d * nfreq + j + 1];
             for (int p = pk_start[d * nfreq + j]; p < pstop; ++p) {
-                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                                  lam, inv2s2, w);
-                for (int b = 0; b < QCL_NB; ++b) {
-                    int live = 0;
-                    for (int c = 0; c < kc && !live; ++c)
-                        live = !all(vloadv(b, td + c * cstride) == (real)0);
-                    if (!live) continue;   /* padding: adds only zeros */
-                    const int t0 = tc + b * VW;
-                    QCL_LOAD_ROTATION(t0)
-                    QCL_PEAK_SAMPLES(pk)
-                    int pa[VW];
-                    vstorev(pix, 0, pa);
-                    for (int c = 0; c < kc; ++c) {
-                        const realv t = vloadv(b, td + c * cstride);
-                        if (all(t == (real)0)) continue;
-                        const realv wt = pk.val * t;
-                        real iv[VW], qv[VW], uv[VW];
-                        vstorev(wt, 0, iv);
-                        vstorev(wt * cc, 0, qv);
-                        vstorev(wt * ss, 0, uv);
-                        for (int l = 0; l < VW; ++l) {
-                            const unsigned int ip = (unsigned int)(pa[l] - pix0);
-                            if (ip >= (unsigned int)npix_acc) continue;   /* guard */
-                            __global acc_t *mp = m + 4 * ((size_t)ip * kc + c);
-                            if (atomic) {
-                                qcl_atomic_add(mp, iv[l]);
-                                qcl_atomic_add(mp + 1, qv[l]);
-                                qcl_atomic_add(mp + 2, uv[l]);
-                            } else {
-                                vstore4(vload4(0, mp) + (acc4_t)(iv[l], qv[l], uv[l], 0), 0,
-                                        mp);
-                            }
+                const qcl_peak pk = qcl_load_peak(pk_table, p);
+                for (int b = 0; b < QCL_NB; b += QCL_IL) {
+                    int any_live = 0;
+                    for (int c = 0; c < kc && !any_live; ++c)
+                        for (int u = 0; u < QCL_IL; ++u)
+                            any_live |= qcl_any(IMASK(vloadv(b + u, td + c * cstride) != (real)0));
+                    if (!any_live) continue;   /* padding: adds only zeros */
+                    qcl_resp r[QCL_IL];
+#pragma unroll
+                    for (int u = 0; u < QCL_IL; ++u)
+                        r[u] = qcl_respond_rot(qcl_load_rot(rot, nsamp_pad, tc + (b + u) * VW),
+                                               pk, nside);
+                    for (int u = 0; u < QCL_IL; ++u)
+                        for (int c = 0; c < kc; ++c) {
+                            const realv t = vloadv(b + u, td + c * cstride);
+                            if (!qcl_any(IMASK(t != (real)0))) continue;
+                            const realv wt = pk.val * t;
+                            qcl_scatter_iqu(m, kc, c, r[u].pix, pix0, npix_acc, wt,
+                                            wt * r[u].cc, wt * r[u].ss, atomic);
                         }
-                    }
                 }
             }
         }
@@ -438,7 +622,7 @@ __kernel void project_transpose_partial_batch(QCL_PEAK_ARGS,
     for (size_t i = 0; i < n4; ++i) vstore4((acc4_t)0, i, part);
     qcl_transpose_items_batch(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code,
                               freq_par, freq_map, nfreq, kmax, cos_a, sin_a, nside, npix,
-                              tod, c0, kc, q * nitems / nq, (q + 1) * nitems / nq, part,
+                              pk_table, tod, c0, kc, q * nitems / nq, (q + 1) * nitems / nq, part,
                               pix0, npix_acc, 0);
 }
 
@@ -469,5 +653,5 @@ __kernel void project_transpose_atomic_batch(QCL_PEAK_ARGS,
     if (it >= (long)ndet * (nsamp_pad / (VW * QCL_NB))) return;
     qcl_transpose_items_batch(rot, nsamp_pad, det_n, ndet, weight, pk_start, pk_code,
                               freq_par, freq_map, nfreq, kmax, cos_a, sin_a, nside, npix,
-                              tod, 0, k, it, it + 1, acc, pix0, npix_acc, 1);
+                              pk_table, tod, 0, k, it, it + 1, acc, pix0, npix_acc, 1);
 }

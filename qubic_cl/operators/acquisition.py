@@ -124,6 +124,21 @@ class Acquisition(Operator):
             freq_par=dev.to_device(np.stack([lam, inv2s2], -1), dt),
             freq_map=dev.to_device(self.map_index, np.int32))
         self.weight = weight
+        self._buf["pk_table"] = self._peak_table()
+
+    def _peak_table(self):
+        """Device table (npeak, 12) of the time-independent part of every kept peak
+        (direction, local basis, value), computed once by the ``make_peaks`` kernel with the
+        projections' own arithmetic (kernels/projection.cl)."""
+        dev, b = self.device, self._buf
+        table = dev.empty((max(self.npeak_total, 1), 12), self.dtype)
+        if self.npeak_total:
+            k = dev.kernel(self.dtype, "make_peaks")
+            k(dev.queue, (self.ndet,), None, b["det_n"].data, np.int32(self.ndet),
+              b["weight"].data, b["pk_start"].data, b["pk_code"].data, b["freq_par"].data,
+              np.int32(self.nu.size), np.int32(self.instrument.kmax), self._cos_a,
+              self._sin_a, table.data)
+        return table
 
     def _pixel_window(self):
         """RING pixel range [pix0, pix0 + n) that any kept peak can reach.
@@ -160,12 +175,14 @@ class Acquisition(Operator):
     def kernel_args(self) -> list:
         """The leading arguments every projection kernel takes (the device-side
         description of the acquisition: rotations, detectors, weights, peak lists,
-        frequencies, horn-array orientation, nside)."""
+        frequencies, horn-array orientation, nside, and the table of the peaks'
+        time-independent part)."""
         b = self._buf
         return [b["rot"].data, np.int32(self.nsamp_pad), b["det_n"].data, np.int32(self.ndet),
                 b["weight"].data, b["pk_start"].data, b["pk_code"].data, b["freq_par"].data,
                 b["freq_map"].data, np.int32(self.nu.size), np.int32(self.instrument.kmax),
-                self._cos_a, self._sin_a, np.int32(self.nside), np.int32(self.npix)]
+                self._cos_a, self._sin_a, np.int32(self.nside), np.int32(self.npix),
+                b["pk_table"].data]
 
     @property
     def nevaluations(self) -> int:
@@ -207,7 +224,7 @@ class Acquisition(Operator):
         part = getattr(self, "_partials", None)
         if part is None or part.shape[0] != nq:
             part = self._partials = dev.empty((nq, n), self.acc_dtype)
-        part.fill(0)
+        # the kernel zeroes the partials
         k = dev.kernel(self.dtype, "project_transpose_partial")
         k(dev.queue, (nq,), (1,), *self.kernel_args(), tod_dev.data, part.data,
           np.int32(self.nmap), *window)
@@ -339,8 +356,7 @@ class Acquisition(Operator):
         are done in passes of ``batch_columns_per_pass`` (the geometry is then computed
         once per pass). The partial maps stay allocated between calls of the same shape
         (``_partials_batch``), as the single form's do. k = 1 runs the batched kernels
-        too (bit-identical to the single form; they zero the partials themselves, which
-        is faster on PoCL than the single form's ``Array.fill``)."""
+        too (bit-identical to the single form; both zero the partials in the kernel)."""
         k = self._check_k(k)
         self._check_device("tod_dev", tod_dev, (k, self.ndet, self.nsamp_pad), self.dtype)
         with self.device.timed("kernels"):
