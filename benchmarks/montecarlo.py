@@ -3,16 +3,18 @@ are solved together (batched operator + batched PCG), against one at a time.
 
 Each row is one process (its peak RSS is the row's): k noise-only realisations of the
 configuration (default: the built-in full-scale one, nrec 1 and 2 per band) simulated,
-then reconstructed together to the tolerance. Rows: k ∈ --batches (k = 1 is today's
-single solve, the baseline), tolerances ∈ --tols.
+then reconstructed together to the tolerance. Rows: k ∈ --batches, tolerances ∈ --tols.
 
     .venv/bin/python benchmarks/montecarlo.py                       # full scale: hours
     .venv/bin/python benchmarks/montecarlo.py --nside 64 --ndet 248 --npointings 1000 \\
-        --batches 1 4 8 --tols 1e-4 1e-8
+        --batches 1 4 8 --tols 1e-4 1e-8 --json mc_small.json
 
-Columns: s/real (wall time of simulation + set-up + PCG, divided by k), the split
-sim / setup / pcg per realisation, iterations (largest of the batch), ratio to the k = 1
-row of the same nrec and tolerance, peak RSS of the row's process.
+The first row of each nrec is today's single solve (k = 1, tolerance 1e-8, per-map 3×3
+blocks), the baseline; then the default preconditioner (sub-band-coupled blocks) for
+every tolerance and k. Columns: s/real (wall time of simulation + set-up + PCG, divided
+by k), the split sim / setup / pcg per realisation, iterations (largest of the batch),
+speed-up over the baseline row, peak RSS of the row's process. ``--json FILE`` keeps the
+rows measured so far: a killed benchmark resumes where it stopped.
 """
 from __future__ import annotations
 
@@ -22,9 +24,10 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 
-def row(nside, ndet, npointings, nrec, k, tol, precision):
+def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="coupled"):
     from qubic_cl.analysis.montecarlo import noise_config
     from qubic_cl.config import SimulationConfig
     from qubic_cl.mapmaking.pipeline import reconstruct, reconstruct_batch
@@ -32,7 +35,8 @@ def row(nside, ndet, npointings, nrec, k, tol, precision):
     cfg = SimulationConfig(nside=nside, precision=precision)
     cfg.instrument.ndet, cfg.pointing.npointings = ndet, npointings
     cfg.bands.nrec = nrec
-    cfg.mapmaking.tol, cfg.mapmaking.maxiter = tol, 2000
+    cfg.mapmaking.mc_tol, cfg.mapmaking.maxiter = tol, 2000
+    cfg.mapmaking.preconditioner = preconditioner
     cfgs = [noise_config(cfg.validate(), i) for i in range(k)]
     t = time.perf_counter()
     sims = [run_simulation(c, progress=False, log=lambda *a: None) for c in cfgs]
@@ -47,11 +51,20 @@ def row(nside, ndet, npointings, nrec, k, tol, precision):
                                  log=lambda *a: None)
     t_rec = time.perf_counter() - t
     pcg = recs[0].timings["pcg"]
-    return {"nrec": nrec, "k": k, "tol": tol, "sim": t_sim / k,
+    return {"nrec": nrec, "k": k, "tol": tol, "preconditioner": preconditioner,
+            "sim": t_sim / k,
             "setup": (t_rec - pcg) / k, "pcg": pcg / k, "total": (t_sim + t_rec) / k,
             "iterations": max(r.niter for r in recs),
             "converged": all(r.converged for r in recs),
             "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+
+
+def _run_row(args, nrec, k, tol, preconditioner):
+    cmd = [sys.executable, __file__, "--row", str(nrec), str(k), str(tol), preconditioner,
+           "--nside", str(args.nside), "--ndet", str(args.ndet),
+           "--npointings", str(args.npointings), "--precision", args.precision]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def main():
@@ -63,37 +76,48 @@ def main():
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--tols", type=float, nargs="+", default=[1e-4, 1e-8])
     ap.add_argument("--precision", default="float32")
-    ap.add_argument("--row", nargs=3, metavar=("NREC", "K", "TOL"), help=argparse.SUPPRESS)
+    ap.add_argument("--json", default="", help="rows file: rows already in it are not "
+                    "measured again (a long benchmark resumes), new rows are added")
+    ap.add_argument("--row", nargs=4, metavar=("NREC", "K", "TOL", "PRECOND"),
+                    help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.row:
         nrec, k, tol = int(args.row[0]), int(args.row[1]), float(args.row[2])
         print(json.dumps(row(args.nside, args.ndet, args.npointings, nrec, k, tol,
-                             args.precision)))
+                             args.precision, args.row[3])))
         return
     from qubic_cl.device import get_device
     print(f"device: {get_device().name}")
     print(f"noise-only realisations: 2 bands x {args.ndet} detectors x {args.npointings} "
           f"pointings, nside {args.nside}, nsub 8, {args.precision}, generic estimator\n")
-    head = (f"{'nrec':>4} {'tol':>7} {'k':>3} {'s/real':>8} {'sim':>6} {'setup':>6} "
-            f"{'pcg':>7} {'iters':>5} {'ratio':>6} {'RSS GiB':>8}")
+    head = (f"{'nrec':>4} {'precond':>8} {'tol':>7} {'k':>3} {'s/real':>8} {'sim':>6} "
+            f"{'setup':>6} {'pcg':>7} {'iters':>5} {'speed-up':>8} {'RSS GiB':>8}")
     print(head + "\n" + "-" * len(head), flush=True)
+    done = {}
+    if args.json and Path(args.json).is_file():
+        for r in json.loads(Path(args.json).read_text())["rows"]:
+            done[(r["nrec"], r["preconditioner"], r["tol"], r["k"])] = r
     t0 = time.perf_counter()
     for nrec in args.nrec:
-        for tol in args.tols:
-            base = None
-            for k in args.batches:
-                cmd = [sys.executable, __file__, "--row", str(nrec), str(k), str(tol),
-                       "--nside", str(args.nside), "--ndet", str(args.ndet),
-                       "--npointings", str(args.npointings), "--precision", args.precision]
-                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
-                r = json.loads(out.strip().splitlines()[-1])
-                base = r["total"] if k == 1 else base
-                ratio = f"{base / r['total']:6.2f}" if base else "     -"
-                print(f"{nrec:>4} {tol:>7.0e} {k:>3} {r['total']:>8.2f} {r['sim']:>6.2f} "
-                      f"{r['setup']:>6.2f} {r['pcg']:>7.2f} {r['iterations']:>5} {ratio} "
-                      f"{r['rss_gib']:>8.2f}", flush=True)
-    print(f"\n(ratio: s/real of k = 1 over this row's, same nrec and tolerance; "
-          f"{time.perf_counter() - t0:.0f} s in all)")
+        # today's single solve: one realisation at 1e-8 with the per-map 3x3 blocks
+        plan = [("block", 1e-8, 1)]
+        plan += [("coupled", tol, k) for tol in args.tols for k in args.batches]
+        base = None
+        for precond, tol, k in plan:
+            key = (nrec, precond, tol, k)
+            r = done.get(key) or _run_row(args, nrec, k, tol, precond)
+            done[key] = r
+            if args.json:
+                from qubic_cl.io import save_text
+                save_text(args.json, json.dumps({"config": vars(args),
+                                                 "rows": list(done.values())}, indent=1))
+            base = r["total"] if base is None else base
+            print(f"{nrec:>4} {precond:>8} {tol:>7.0e} {k:>3} {r['total']:>8.2f} "
+                  f"{r['sim']:>6.2f} {r['setup']:>6.2f} {r['pcg']:>7.2f} "
+                  f"{r['iterations']:>5} {base / r['total']:>8.2f} {r['rss_gib']:>8.2f}",
+                  flush=True)
+    print(f"\n(speed-up: s/real of the first row of the same nrec, today's single solve, "
+          f"over this row's; {time.perf_counter() - t0:.0f} s in all)")
 
 
 if __name__ == "__main__":

@@ -205,6 +205,8 @@ class MapMakingConfig:
     seed_planck: int = 7
     bandpass_correction: bool = True
     tol: float = 1e-8             # relative residual of the PCG
+    mc_tol: float = 1e-4          # relative residual of the Monte-Carlo noise solves (noise,
+                                  # forecast, fit; validation/pcg_tolerance.py)
     maxiter: int = 500
     preconditioner: str = "coupled"  # coupled: per-pixel (3 nrec)² blocks of a band | block:
                                   # per-map 3x3 (I, Q, U) blocks | none (true/false of
@@ -229,6 +231,7 @@ class MapMakingConfig:
         _require(0 < self.coverage_cut < 1, f"{p}.coverage_cut", "must be in (0, 1)",
                  self.coverage_cut)
         _require(self.tol > 0, f"{p}.tol", "must be > 0", self.tol)
+        _require(0 < self.mc_tol < 1, f"{p}.mc_tol", "must be in (0, 1)", self.mc_tol)
         _require(isinstance(self.maxiter, int) and self.maxiter >= 1, f"{p}.maxiter",
                  "must be an integer >= 1", self.maxiter)
         _require(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
@@ -240,7 +243,10 @@ class MapMakingConfig:
                  self.deflation)
 
 
-COVARIANCES = ("mc", "knox")
+#: analysis.covariance (qubic_cl.analysis.covmat): paper = the reference's recipe (MC noise +
+#: sample variance at f_sky 0.015, np.linalg.pinv); mc = the same, Cholesky, refused unless
+#: positive definite (nreal >> vector size), f_sky = analysis.fsky; knox = analytic Gaussian
+COVARIANCES = ("mc", "knox", "paper")
 NOISE_COVARIANCES = ("full", "ell", "diag")
 PLANCK_CHANNELS = (30, 44, 70, 100, 143, 217, 353)
 
@@ -262,11 +268,12 @@ class AnalysisConfig:
     planck_beam: bool = False     # smooth the Planck-like maps by their beams
                                   # (then beam-equalised pairs)
     nrec_spectral_imaging: int = 2   # maps per physical band in case 4
-    covariance: str = "mc"        # mc: Monte-Carlo noise + sample variance (paper) | knox: analytic
+    covariance: str = "mc"        # mc: MC noise + sample variance | knox: analytic | paper:
+                                  # the reference's (fsky 0.015, pinv); see COVARIANCES
     noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)
     sample_variance: bool = True
     fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask
-                                  # (0.015: paper)
+                                  # (0.015: paper); ignored by covariance = "paper" (0.015)
     nwalkers: int = 32
     nsteps: int = 5000
     discard: int = 1000

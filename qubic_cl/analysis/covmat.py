@@ -1,22 +1,43 @@
-"""Spectra vectors and their covariances (spec 8.4).
+"""Spectra vectors, their covariances and the inverses the likelihood applies (spec 8.4).
 
 Vectors are the flattened upper-triangle spectra, spectrum-major then ℓ:
 ``x[s * nbins + b]`` = D_b of pair s = (i, j), i ≤ j, row-major (``spectra.spectrum_pairs``;
 ``spectra.upper_triangle`` and ``spectra.full_from_upper`` convert between the symmetric
 (…, nmaps, nmaps, nbins) storage and the (…, nspec, nbins) one).
 
-Two covariances (:func:`spectra_covariance`):
+Three covariances (:func:`spectra_covariance`, ``analysis.covariance``), with the inverse
+each is used through (:data:`INVERSES`, :class:`InverseCovariance`, shared by the emcee
+likelihood and the Fisher σ):
 
-* ``mc`` (the paper): the Monte-Carlo covariance of the noise spectra
-  (:func:`noise_covariance`: full, ell, diag) plus the Gaussian sample variance of the
-  debiased mean signal (:func:`sample_variance_covariance`); it needs many more
-  realisations than the vector has elements.
+* ``paper``: the reference's recipe exactly (spec 8.4): the Monte-Carlo covariance of the
+  noise spectra (``np.cov`` over the realisations, :func:`noise_covariance`) plus the
+  Gaussian sample variance of the debiased mean signal (:func:`sample_variance_covariance`)
+  with **f_sky = PAPER_FSKY = 0.015 hard-coded** (whatever ``analysis.fsky`` says), inverted
+  by ``np.linalg.pinv`` (default cutoff: singular values ≤ 1e-15 × the largest dropped), no
+  positive-definiteness check; χ² = rᵀ C⁺ r. With n_real realisations the noise part has
+  rank ≤ n_real − 1 and the sample variance of a CMB-like sky (one spectrum shape in
+  every map: each ℓ block of rank ≈ 1) rank ≈ nbins, so a vector longer than
+  n_real − 1 + nbins (20 realisations, 3 spectra × 16 bins = 48 > 35) has a singular C,
+  whose missing directions pinv silently drops. Then, if the model derivative J lies in
+  the range of the sample variance S (∂m/∂r of a CMB-like sky does), Jᵀ C⁺ J = Jᵀ S⁺ J:
+  the noise drops out of the Fisher σ(r) entirely. With few realisations the debiased mean
+  signal may have a per-bin map-map matrix that is not positive definite, and C negative
+  eigenvalues, which pinv keeps with negative weights (χ² unbounded below along them;
+  ``InverseCovariance.negative`` counts them); and the inverse of a Monte-Carlo noise
+  covariance from n_real ≳ n realisations is biased high (Hartlap et al. 2007: E[Ĉ⁻¹] =
+  C⁻¹ (n_real − 1)/(n_real − n − 2) for a pure Monte-Carlo Ĉ). Use it to reproduce the
+  reference's numbers, expected biased low in σ(r) when n_real is below a few × the
+  vector size (the hypothesis of issue 12).
+* ``mc``: the same Monte-Carlo covariance, with the sample-variance f_sky a parameter
+  (default the measured one), applied through its Cholesky factor and refused (ValueError
+  saying why) when not positive definite, e.g. rank deficient: it needs n_real ≫ the
+  vector size (or the ``ell``/``diag`` noise modes).
 * ``knox``: the analytic Gaussian covariance of the cross-spectra,
   Cov = [C^{ac} C^{bd} + C^{ad} C^{bc}] / ((2ℓ + 1) f_sky Δℓ), with C = signal + mean
   Monte-Carlo noise spectra (all cross-noise terms, so the sub-band noise correlations
-  enter): positive definite with few realisations.
+  enter): positive definite with few realisations; Cholesky as ``mc``.
 
-Differences from the reference (documented choices):
+Differences of ``mc``/``knox`` from the reference (documented choices):
 
 * C⁻¹ is applied through a Cholesky factor C = L Lᵀ (:func:`cholesky`, with
   ``scipy.linalg.cholesky``), not ``np.linalg.pinv``. For a positive-definite C both give
@@ -34,13 +55,20 @@ import scipy.linalg
 
 from .spectra import effective_fsky, full_from_upper, upper_triangle
 
-__all__ = ["PAPER_FSKY", "check_sizes", "cholesky", "covariance", "data_vector",
-           "noise_covariance", "positive_spectra", "sample_variance_covariance",
-           "spectra_covariance"]
+__all__ = ["INVERSES", "PAPER_FSKY", "PINV_RCOND", "InverseCovariance", "as_inverse",
+           "check_sizes", "cholesky", "covariance", "data_vector", "noise_covariance",
+           "positive_spectra", "sample_variance_covariance", "spectra_covariance"]
 
 #: f_sky of the sample variance in the paper: its code hard-codes 0.015 in the
 #: sample-variance term (the reference's current code uses the observed sky fraction)
 PAPER_FSKY = 0.015
+
+#: np.linalg.pinv's default cutoff (rcond): singular values ≤ PINV_RCOND × the largest one
+#: are dropped from C⁺ (the reference calls pinv with its defaults)
+PINV_RCOND = 1e-15
+
+#: the inverse each ``analysis.covariance`` is applied through (:class:`InverseCovariance`)
+INVERSES = {"mc": "cholesky", "knox": "cholesky", "paper": "pinv"}
 
 
 def _flat_realisations(x, name) -> np.ndarray:
@@ -139,15 +167,10 @@ def sample_variance_covariance(signal, ell_eff, delta_ell, fsky) -> np.ndarray:
     return cov.reshape(nspec * nbins, nspec * nbins)
 
 
-def covariance(noise_spectra, signal=None, *, ell_eff=None, delta_ell=30.0, fsky=None,
-               mode: str = "full") -> np.ndarray:
-    """Total covariance: ``noise_covariance(noise_spectra, mode)`` plus, if ``signal``
-    (nspec, nbins) is given, ``sample_variance_covariance(signal, ell_eff, delta_ell,
-    fsky)`` (fsky required: the measured effective fsky, a mask, or ``PAPER_FSKY``).
-    Checked positive definite (``cholesky``); the shapes of the inputs are checked before
-    any computation."""
+def _total_covariance(noise_spectra, signal, ell_eff, delta_ell, fsky, mode) -> np.ndarray:
+    """``noise_covariance`` + (if ``signal``) ``sample_variance_covariance``, the shapes of
+    the inputs checked before any computation; no positive-definiteness check."""
     x = np.asarray(noise_spectra, float)
-    nreal = len(x) if x.ndim else 0
     sv = None
     if signal is not None:
         if ell_eff is None or fsky is None:
@@ -168,6 +191,19 @@ def covariance(noise_spectra, signal=None, *, ell_eff=None, delta_ell=30.0, fsky
     cov = noise_covariance(x, mode)
     if sv is not None:
         cov = cov + sv
+    return cov
+
+
+def covariance(noise_spectra, signal=None, *, ell_eff=None, delta_ell=30.0, fsky=None,
+               mode: str = "full") -> np.ndarray:
+    """Total covariance: ``noise_covariance(noise_spectra, mode)`` plus, if ``signal``
+    (nspec, nbins) is given, ``sample_variance_covariance(signal, ell_eff, delta_ell,
+    fsky)`` (fsky required: the measured effective fsky, a mask, or ``PAPER_FSKY``).
+    Checked positive definite (``cholesky``); the shapes of the inputs are checked before
+    any computation."""
+    x = np.asarray(noise_spectra, float)
+    nreal = len(x) if x.ndim else 0
+    cov = _total_covariance(x, signal, ell_eff, delta_ell, fsky, mode)
     cholesky(cov, nreal=nreal if mode == "full" else None)
     return cov
 
@@ -214,6 +250,81 @@ def cholesky(cov, nreal: int | None = None) -> np.ndarray:
     return L
 
 
+class InverseCovariance:
+    """C⁻¹ of a covariance as the likelihood and the Fisher matrix apply it (spec 8.4).
+
+    cov : (n, n) covariance of the spectra vector [µK⁴].
+    method : 'cholesky' (``mc``, ``knox``): C = L Lᵀ (:func:`cholesky`: refused unless
+        symmetric positive definite), C⁻¹ = L⁻ᵀ L⁻¹; 'pinv' (``paper``, the reference):
+        C⁺ = ``np.linalg.pinv(cov)`` with its default cutoff (:data:`PINV_RCOND`), no
+        symmetry or positive-definiteness check (only square and finite).
+    nreal : realisations behind a Monte-Carlo ``cov`` (only for the Cholesky error advice).
+
+    Attributes: ``cov`` (n, n), ``method``, ``n``, ``rank`` (n for Cholesky; for pinv the
+    number of singular values kept, those > PINV_RCOND × the largest), ``negative`` (0 for
+    Cholesky; for pinv the number of eigenvalues of (C + Cᵀ)/2 below −PINV_RCOND × the
+    largest singular value: directions kept with a negative weight, so that χ² can be
+    negative — an indefinite C, e.g. the sample variance of a debiased mean signal whose
+    per-bin map-map matrix is not positive definite), ``matrix`` (n, n) C⁻¹ or C⁺ [µK⁻⁴].
+    """
+
+    def __init__(self, cov, method: str = "cholesky", nreal: int | None = None):
+        if method not in ("cholesky", "pinv"):
+            raise ValueError(f"method: 'cholesky' or 'pinv' (got {method!r})")
+        c = np.asarray(cov, float)
+        self.cov, self.method, self.n = c, method, len(c) if c.ndim else 0
+        if method == "cholesky":
+            L = cholesky(c, nreal=nreal)
+            # L⁻¹ once (triangular solve against I): χ² = ‖r L⁻ᵀ‖² is then one matrix
+            # product per call (per-call triangular solves are ~1000x slower threaded)
+            self._w = scipy.linalg.solve_triangular(L, np.eye(len(L)), lower=True).T
+            self.rank, self.negative = self.n, 0
+            self._matrix = None
+            return
+        if c.ndim != 2 or c.shape[0] != c.shape[1]:
+            raise ValueError(f"covariance: need a square matrix (got shape {c.shape})")
+        if not np.all(np.isfinite(c)):
+            raise ValueError("covariance: non-finite entries")
+        self._matrix = np.linalg.pinv(c)                 # the reference: default rcond
+        s = np.linalg.svd(c, compute_uv=False)
+        cut = PINV_RCOND * (s[0] if s.size else 0.0)
+        self.rank = int(np.sum(s > cut)) if s.size and s[0] > 0 else 0
+        self.negative = int(np.sum(np.linalg.eigvalsh(0.5 * (c + c.T)) < -cut)) \
+            if self.rank else 0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(n, n) C⁻¹ (Cholesky) or C⁺ (pinv)."""
+        if self._matrix is None:
+            self._matrix = self._w @ self._w.T
+        return self._matrix
+
+    def chi2(self, r) -> np.ndarray:
+        """χ² = rᵀ C⁻¹ r for residuals r (..., n) → (...): ‖r L⁻ᵀ‖² (Cholesky) or
+        Σ (r C⁺) r (pinv)."""
+        r = np.asarray(r, float)
+        if self.method == "cholesky":
+            z = r @ self._w
+            return np.sum(z * z, axis=-1)
+        return np.sum((r @ self._matrix) * r, axis=-1)
+
+    def form(self, a, b=None) -> np.ndarray:
+        """a C⁻¹ bᵀ for a (k, n) and b (m, n) (default a) → (k, m), e.g. the Fisher matrix
+        of the model derivatives a = b = ∂m/∂θ."""
+        a = np.atleast_2d(np.asarray(a, float))
+        b = a if b is None else np.atleast_2d(np.asarray(b, float))
+        if self.method == "cholesky":
+            za = a @ self._w
+            return za @ (za if b is a else b @ self._w).T
+        return a @ self._matrix @ b.T
+
+
+def as_inverse(cov) -> InverseCovariance:
+    """``cov`` itself if an :class:`InverseCovariance`, else its Cholesky inverse (the
+    default of the likelihood and Fisher functions given a plain (n, n) matrix)."""
+    return cov if isinstance(cov, InverseCovariance) else InverseCovariance(cov)
+
+
 def check_sizes(data_size, cov_shape, model):
     """ValueError unless the covariance is square and matches the data vector (size
     ``data_size``, None: not checked) and the model (a ``SkyModel``) vector sizes."""
@@ -244,23 +355,33 @@ def positive_spectra(total, floor: float = 1e-3):
 
 def spectra_covariance(method: str, noise_spectra, ell_eff, delta_ell, fsky, signal=None,
                        noise_mode: str = "full"):
-    """The covariance of the debiased spectra vector; returns (cov (n, n), number of
-    eigenvalues raised by :func:`positive_spectra`, 0 for 'mc').
+    """The covariance of the debiased spectra vector; returns (cov (n, n) [µK⁴], number
+    of eigenvalues raised by :func:`positive_spectra`, 0 for 'mc' and 'paper'). Apply it
+    through ``InverseCovariance(cov, INVERSES[method])``.
 
     method : 'mc' — ``covariance(noise_spectra, signal, …, mode=noise_mode)``: the
         Monte-Carlo noise covariance plus the sample variance of ``signal`` (the paper
-        uses the debiased mean signal spectra); 'knox' — ``sample_variance_covariance``
-        of C = mean noise spectra + ``signal`` (a fiducial model), made positive definite
+        uses the debiased mean signal spectra), checked positive definite; 'paper' — the
+        same sum with f_sky = PAPER_FSKY = 0.015 and no positive-definiteness check (it is
+        pseudo-inverted, :data:`INVERSES`); 'knox' — ``sample_variance_covariance`` of
+        C = mean noise spectra + ``signal`` (a fiducial model), made positive definite
         per bin by :func:`positive_spectra`.
     noise_spectra : (nreal, nspec, nbins) [µK²]; ell_eff (nbins,); delta_ell scalar or
-        (nbins,); fsky a number; signal : (nspec, nbins) [µK²] or None (no sample
-        variance in 'mc', noise only in 'knox').
+        (nbins,); fsky a number ('paper': None or PAPER_FSKY, the value it hard-codes);
+        signal : (nspec, nbins) [µK²] or None (no sample variance in 'mc'/'paper', noise
+        only in 'knox').
     """
     if method == "mc":
         return covariance(noise_spectra, signal, ell_eff=ell_eff, delta_ell=delta_ell,
                           fsky=fsky, mode=noise_mode), 0
+    if method == "paper":
+        if fsky is not None and fsky != PAPER_FSKY:
+            raise ValueError(f"fsky: 'paper' hard-codes PAPER_FSKY = {PAPER_FSKY} (got "
+                             f"{fsky}; use 'mc' for another f_sky)")
+        return _total_covariance(noise_spectra, signal, ell_eff, delta_ell, PAPER_FSKY,
+                                 noise_mode), 0
     if method != "knox":
-        raise ValueError(f"method: 'mc' or 'knox' (got {method!r})")
+        raise ValueError(f"method: 'mc', 'knox' or 'paper' (got {method!r})")
     total = np.asarray(noise_spectra, float).mean(axis=0)
     if signal is not None:
         total = total + signal

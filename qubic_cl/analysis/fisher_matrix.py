@@ -1,14 +1,15 @@
 """Fisher forecast of the BB-spectra likelihood (spec 8.4): F_ab = ∂_a mᵀ C⁻¹ ∂_b m at a
-fiducial, by central finite differences of the sky model, and the marginalised σ."""
+fiducial, by central finite differences of the sky model, and the marginalised σ; C⁻¹ is
+the likelihood's (``covmat.InverseCovariance``: Cholesky, or the pseudo-inverse of
+``paper``)."""
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
-from .covmat import check_sizes, cholesky
+from .covmat import InverseCovariance, as_inverse, check_sizes
 from .model import SkyModel
 from .priors import ParameterSet
 
@@ -36,15 +37,19 @@ def fisher(model: SkyModel, params, cov, fiducial=None, steps=None,
     """Fisher matrix F_ab = ∂_a mᵀ C⁻¹ ∂_b m at the fiducial, by central finite
     differences of the model (one vectorised call), and the marginalised σ.
 
+    cov : (n, n) [µK⁴] (applied through its Cholesky factor) or an ``InverseCovariance``
+        (e.g. the pseudo-inverse of ``paper``; pass the likelihood's ``inverse`` so both
+        use the same C⁻¹).
+
     fiducial : mapping name → value or (nfree,) array; default the config's ``init``.
     steps : mapping name → step or (nfree,); default 10⁻³ × (max − min) for uniform
         priors, 10⁻² σ for Gaussian ones. Gaussian priors add 1/σ² to F (include_priors);
         uniform boxes are ignored.
     """
     ps = params if isinstance(params, ParameterSet) else ParameterSet(params)
-    cov = np.asarray(cov, float)
-    check_sizes(None, cov.shape, model)
-    L = cholesky(cov)
+    c = cov.cov if isinstance(cov, InverseCovariance) else np.asarray(cov, float)
+    check_sizes(None, c.shape, model)
+    icov = as_inverse(cov)
 
     def per_param(x, default, name):
         if x is None:
@@ -69,8 +74,7 @@ def fisher(model: SkyModel, params, cov, fiducial=None, steps=None,
     pts = np.concatenate([theta0 + np.diag(h), theta0 - np.diag(h)])
     m = model.flat(ps.full(pts))
     deriv = (m[:ps.nfree] - m[ps.nfree:]) / (2 * h[:, None])         # (nfree, n)
-    z = scipy.linalg.solve_triangular(L, deriv.T, lower=True)       # L⁻¹ ∂m
-    F = z.T @ z
+    F = icov.form(deriv)                                            # ∂mᵀ C⁻¹ ∂m
     if include_priors:
         for k, p in enumerate(ps.free):
             if p.prior == "gaussian":

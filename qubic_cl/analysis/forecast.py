@@ -35,13 +35,19 @@ Realisation k uses the noise draw of the external data of noise realisation k
 of the likelihood maps is the very noise that entered the reconstruction, as with real
 data.
 
-Covariance (``analysis.covariance``, see ``covmat.spectra_covariance``): ``mc`` (the
-paper) is the Monte-Carlo covariance of the noise spectra (``analysis.noise_covariance``:
-full, ell, diag) plus the sample variance of the debiased mean signal; ``knox`` is the
-analytic Gaussian covariance of the cross-spectra with C = fiducial model + mean
-Monte-Carlo noise spectra, positive definite with few realisations (the small
-configuration). f_sky: ``analysis.fsky``, 0 = the measured effective f_sky of the
-apodised mask.
+Covariance (``analysis.covariance``, see ``covmat``): ``paper`` is the reference's recipe
+exactly: the Monte-Carlo covariance of the noise spectra (``analysis.noise_covariance``:
+full, ell, diag) plus the sample variance of the debiased mean signal with f_sky = 0.015
+hard-coded (``analysis.fsky`` is ignored, and a note logged if it is set), inverted by
+``np.linalg.pinv`` whatever its rank or sign (``fit.json`` ``"covariance_rank"``: the
+singular values pinv keeps, ``"covariance_negative_eigenvalues"``: those it keeps with a
+negative weight); ``mc`` is the same Monte-Carlo covariance with f_sky =
+``analysis.fsky`` (0 = the measured effective f_sky of the apodised mask), refused unless
+positive definite (n_real ≫ vector size); ``knox`` is the analytic Gaussian covariance of
+the cross-spectra with C = fiducial model + mean Monte-Carlo noise spectra, positive
+definite with few realisations (the small configuration). The emcee likelihood and the
+Fisher σ use the same inverse (``covmat.InverseCovariance``: Cholesky for mc/knox, pinv for
+paper).
 """
 from __future__ import annotations
 
@@ -154,20 +160,32 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     return res
 
 
-def _covariance(cfg, model, fid_full, sp, data):
-    """The case's covariance (``analysis.covariance``) and f_sky; the sample variance is
-    that of the debiased data for 'mc' (the paper), of the fiducial model for 'knox'."""
-    from .covmat import spectra_covariance
+def _covariance(cfg, model, fid_full, sp, data, log=lambda *a: None):
+    """The case's covariance (``analysis.covariance``), its inverse and f_sky: returns
+    (cov (n, n) [µK⁴], ``InverseCovariance``, f_sky, number of eigenvalues raised for
+    'knox'). The sample variance is that of the debiased data for 'mc' and 'paper', of the
+    fiducial model for 'knox'; 'paper' uses f_sky = PAPER_FSKY whatever ``analysis.fsky``."""
+    from .covmat import INVERSES, PAPER_FSKY, InverseCovariance, spectra_covariance
     a = cfg.analysis
-    fsky = a.fsky or float(sp["fsky"])
+    if a.covariance == "paper":
+        if a.fsky and a.fsky != PAPER_FSKY:
+            log(f"  analysis.fsky = {a.fsky} ignored: covariance 'paper' hard-codes "
+                f"f_sky = {PAPER_FSKY} (use 'mc' for another f_sky)")
+        fsky = PAPER_FSKY
+    else:
+        fsky = a.fsky or float(sp["fsky"])
     nspec, nbins = sp["noise"].shape[1:]
     signal = None
     if a.sample_variance:
-        signal = data.reshape(nspec, nbins) if a.covariance == "mc" else model(fid_full)
+        signal = (data.reshape(nspec, nbins) if a.covariance in ("mc", "paper")
+                  else model(fid_full))
     cov, nclip = spectra_covariance(a.covariance, sp["noise"], sp["ell_eff"],
                                     float(sp["delta_ell"]), fsky, signal,
                                     noise_mode=a.noise_covariance)
-    return cov, fsky, nclip
+    mc_full = a.covariance == "mc" and a.noise_covariance == "full"
+    icov = InverseCovariance(cov, INVERSES[a.covariance],
+                             nreal=len(sp["noise"]) if mc_full else None)
+    return cov, icov, fsky, nclip
 
 
 def _fit_case(cfg, case, sp, out, log) -> dict:
@@ -193,15 +211,20 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     fid = fiducial(cfg, case)
     fid_full = params.full(params.fiducial)
     data = data_vector(sp["signal"], sp["noise"])
-    cov, fsky, nclip = _covariance(cfg, model, fid_full, sp, data)
+    cov, icov, fsky, nclip = _covariance(cfg, model, fid_full, sp, data, log)
     if nclip:
         log(f"  case {case.number}: {nclip} eigenvalue(s) of the per-bin map-map spectra "
             f"raised to make the Knox covariance positive definite (few realisations)")
+    if icov.rank < icov.n or icov.negative:
+        log(f"  case {case.number}: covariance of rank {icov.rank} of {icov.n} with "
+            f"{icov.negative} negative eigenvalue(s) (pinv, {len(sp['noise'])} "
+            f"realisations): {icov.n - icov.rank} direction(s) dropped, {icov.negative} "
+            f"weighted negatively")
     t = time.perf_counter()
-    res = sample(data, cov, model, params, nwalkers=a.nwalkers,
+    res = sample(data, icov, model, params, nwalkers=a.nwalkers,
                  nsteps=a.nsteps, discard=a.discard, thin=a.thin, seed=a.seed)
     t_mcmc = time.perf_counter() - t
-    fis = fisher(model, params, cov, fiducial={n: fid[n] for n in params.free_names})
+    fis = fisher(model, params, icov, fiducial={n: fid[n] for n in params.free_names})
     kept = a.nsteps - a.discard
     names = params.free_names
     theta_best = best_sample(res.chain, res.log_prob)
@@ -218,6 +241,8 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         "maps": [str(x) for x in sp["labels"]], "nspec": int(sp["signal"].shape[1]),
         "nbins": int(len(sp["ell_eff"])), "ell_eff": [float(x) for x in sp["ell_eff"]],
         "nreal": int(len(sp["signal"])), "covariance": a.covariance, "fsky": fsky,
+        "inverse": icov.method, "covariance_rank": icov.rank,
+        "covariance_negative_eigenvalues": icov.negative,
         "knox_eigenvalues_raised": nclip,
         "fiducial": {k: float(v) for k, v in fid.items()},
         "posterior": res.summary, "sigma_r": res.summary["r"]["std"],

@@ -3,8 +3,9 @@
 ln P(θ) = ln prior(θ) − ½ χ²(θ), χ² = (d − m(θ))ᵀ C⁻¹ (d − m(θ)), for the data vector d
 (``covmat.data_vector``), the covariance C (``covmat.covariance`` or
 ``covmat.spectra_covariance``), the sky model m (``model.SkyModel``) and the
-parameters θ (``priors.ParameterSet``); C⁻¹ is applied through its Cholesky factor
-(``covmat.cholesky``).
+parameters θ (``priors.ParameterSet``); C⁻¹ is a ``covmat.InverseCovariance``: the
+Cholesky factor of a plain matrix (``covmat.cholesky``, ``mc``/``knox``) or the one given,
+e.g. ``InverseCovariance(cov, "pinv")`` for the reference's pseudo-inverse (``paper``).
 """
 from __future__ import annotations
 
@@ -12,9 +13,8 @@ from dataclasses import dataclass, field
 
 import emcee
 import numpy as np
-import scipy.linalg
 
-from .covmat import check_sizes, cholesky
+from .covmat import InverseCovariance, as_inverse, check_sizes
 from .model import SkyModel
 from .priors import ParameterSet
 
@@ -24,8 +24,10 @@ __all__ = ["GaussianLikelihood", "SampleResult", "sample"]
 class GaussianLikelihood:
     """ln P(θ) = ln prior(θ) − ½ (d − m(θ))ᵀ C⁻¹ (d − m(θ)) (spec 8.4), vectorised.
 
-    data : (nspec*nbins,) or (nspec, nbins) [µK²]; cov : (n, n); model : SkyModel;
-    params : ParameterSet or its config dict. Calling the object with θ (nwalk, nfree)
+    data : (nspec*nbins,) or (nspec, nbins) [µK²]; cov : (n, n) [µK⁴] (applied through
+    its Cholesky factor) or an ``InverseCovariance`` (its method, e.g. 'pinv', used as
+    is); model : SkyModel; params : ParameterSet or its config dict. Attributes
+    ``cov`` (n, n) and ``inverse`` (the InverseCovariance). Calling the object with θ (nwalk, nfree)
     returns (nwalk,) ln P — the function handed to ``emcee.EnsembleSampler(...,
     vectorize=True)``; model evaluations are skipped for walkers outside the prior.
     """
@@ -40,20 +42,17 @@ class GaussianLikelihood:
         if d.ndim not in (1, 2):
             raise ValueError(f"data: need (n,) or (nspec, nbins) (got shape {d.shape})")
         self.data = d.ravel()
-        cov = np.asarray(cov, float)
-        check_sizes(self.data.size, cov.shape, model)
-        self.cov = cov
-        L = cholesky(cov)
-        # L⁻¹ once (triangular solve against I): χ² = ‖L⁻¹ r‖² is then one matrix product
-        # per call (per-call triangular solves are ~1000x slower under threaded BLAS).
-        self._Linv_T = scipy.linalg.solve_triangular(L, np.eye(len(L)), lower=True).T
+        c = cov.cov if isinstance(cov, InverseCovariance) else np.asarray(cov, float)
+        check_sizes(self.data.size, c.shape, model)
+        self.inverse = as_inverse(cov)
+        self.cov = self.inverse.cov
 
     def chi2(self, theta) -> np.ndarray:
-        """(nwalk,) χ² = rᵀ C⁻¹ r = ‖L⁻¹ r‖², C = L Lᵀ (Cholesky)."""
+        """(nwalk,) χ² = rᵀ C⁻¹ r (``InverseCovariance.chi2``: ‖L⁻¹ r‖² for C = L Lᵀ, or
+        rᵀ C⁺ r with the pseudo-inverse)."""
         theta = np.atleast_2d(theta)
         r = self.data - self.model.flat(self.params.full(theta))
-        z = r @ self._Linv_T
-        return np.sum(z * z, axis=1)
+        return self.inverse.chi2(r)
 
     def log_like(self, theta) -> np.ndarray:
         return -0.5 * self.chi2(theta)
@@ -96,7 +95,9 @@ class SampleResult:
 def sample(data, cov, model: SkyModel, params, nwalkers: int = 32, nsteps: int = 2000,
            discard: int | None = None, thin: int = 1, seed: int | None = None,
            initial=None, progress: bool = False) -> SampleResult:
-    """Run emcee's EnsembleSampler (stretch move, ``vectorize=True``) on the posterior.
+    """Run emcee's EnsembleSampler (stretch move, ``vectorize=True``) on the posterior of
+    ``GaussianLikelihood(data, cov, model, params)`` (cov: (n, n) or an
+    ``InverseCovariance``).
 
     discard defaults to nsteps // 4; ``seed`` seeds both the starting points and emcee's
     moves (reproducible); ``initial`` (nwalkers, nfree) overrides the starting points.

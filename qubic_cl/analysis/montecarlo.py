@@ -43,8 +43,10 @@ def realization_seeds(seed: int, k: int) -> tuple:
 
 
 def noise_config(cfg, k: int):
-    """The configuration of noise realisation k: no sky signal, keyed seeds."""
+    """The configuration of noise realisation k: no sky signal, keyed seeds, and the PCG
+    tolerance of the Monte-Carlo (``mapmaking.tol`` = ``mapmaking.mc_tol``)."""
     c = copy.deepcopy(cfg)
+    c.mapmaking.tol = cfg.mapmaking.mc_tol
     c.sky.cmb = c.sky.dust = c.sky.synchrotron = False
     c.noise.enabled = True
     c.mapmaking.bandpass_correction = False

@@ -36,7 +36,7 @@ def write_report(cfg, out) -> Path:
         f"Spectra: NaMaster BB, C1 apodisation {a.aposize}°, B purification, Δℓ = {a.nlb}, "
         f"ℓ_eff ≥ {a.lmin}, ℓ < {a.lmax or 2 * cfg.nside}. Likelihood: {a.nreal} noise "
         f"realisations, covariance '{a.covariance}'"
-        + (f" (noise part '{a.noise_covariance}')" if a.covariance == "mc" else "")
+        + (f" (noise part '{a.noise_covariance}')" if a.covariance in ("mc", "paper") else "")
         + f", sample variance {'on' if a.sample_variance else 'off'}; emcee "
         f"{a.nwalkers} walkers × {a.nsteps} steps (discard {a.discard}).", "",
         "| case | sky and data | free | maps | spectra × bins | f_sky | σ(r) MCMC | "

@@ -95,6 +95,46 @@ def test_resume_recomputes_nothing(forecast):
     assert any("already done" in str(x) for x in logs)
 
 
+def test_paper_covariance_end_to_end(forecast, tmp_path):
+    """Case 1 refitted with ``analysis.covariance = "paper"`` on a copy of the computed
+    spectra (4 realisations, 3 spectra × 4 bins): f_sky 0.015 whatever analysis.fsky, the
+    covariance pseudo-inverted (its noise part has rank ≤ 3 < 12), and the χ² at the
+    fiducial and the Fisher σ(r) those of pinv(C) computed here from the saved C."""
+    import copy
+    import shutil
+
+    from qubic_cl.analysis.model import SkyModel
+    from qubic_cl.analysis.priors import ParameterSet
+    cfg, _, out, _ = forecast
+    dst = tmp_path / "forecast"
+    shutil.copytree(out, dst)
+    paper = copy.deepcopy(cfg)
+    paper.analysis.covariance, paper.analysis.fsky = "paper", 0.05
+    logs = []
+    fit = run_forecast(paper.validate(), (1,), out=dst, progress=False,
+                       log=logs.append)[1]
+    assert not any("spectra recomputed" in str(x) for x in logs)
+    assert any("fsky = 0.05 ignored" in str(x) for x in logs)
+    assert fit["covariance"] == "paper" and fit["inverse"] == "pinv"
+    assert fit["fsky"] == 0.015 and fit["ndata"] == 12
+    assert 3 <= fit["covariance_rank"] <= 12
+    with np.load(dst / "case1" / "chain.npz") as f:
+        data, cov, m_fid = f["data"], f["cov"], f["model_fiducial"]
+    P = np.linalg.pinv(cov)
+    assert fit["covariance_rank"] == int(np.sum(np.linalg.svd(cov, compute_uv=False)
+                                                > 1e-15 * np.linalg.norm(cov, 2)))
+    assert fit["covariance_negative_eigenvalues"] == int(np.sum(
+        np.linalg.eigvalsh(cov) < -1e-15 * np.linalg.norm(cov, 2)))
+    res = data - m_fid
+    assert fit["chi2_fiducial"] == pytest.approx(res @ P @ res, rel=1e-10)
+    with np.load(dst / "case1" / "spectra.npz") as f:
+        model = SkyModel(f["nus"], f["ell_eff"], T_d=cfg.sky.T_d)
+    ps = ParameterSet(parameter_config(paper, CASES[1]))
+    J = model.flat(ps.full([1.0])) - model.flat(ps.full([0.0]))     # r enters linearly
+    assert fit["sigma_r_fisher"] == pytest.approx(1 / np.sqrt(J @ P @ J), rel=1e-6)
+    assert fit["sigma_r"] > 0 and np.isfinite(fit["sigma_r"])
+
+
 def test_other_configuration_refused(forecast):
     cfg, _, out, _ = forecast
     other = tiny(out.parent.parent)

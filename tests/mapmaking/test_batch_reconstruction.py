@@ -17,7 +17,8 @@ def _cfg(precision="float64", nrec=1, bands=(150, 220), **mm):
     cfg = SimulationConfig(nside=16, precision=precision)
     cfg.bands.bands, cfg.bands.nsub, cfg.bands.nrec = list(bands), 4, nrec
     cfg.instrument.ndet, cfg.pointing.npointings = 30, 120
-    cfg.mapmaking.tol, cfg.mapmaking.maxiter = 1e-9, 400
+    cfg.mapmaking.tol = cfg.mapmaking.mc_tol = 1e-9
+    cfg.mapmaking.maxiter = 400
     for k, v in mm.items():
         setattr(cfg.mapmaking, k, v)
     return cfg.validate()
