@@ -531,6 +531,7 @@ class CoupledBlockPreconditioner(Operator):
         full[:, np.arange(n3), np.arange(n3)] += diag[:, self.coupled].T
         #: (ncoupled, 3 nmap, 3 nmap) inverses of the coupled pixels' blocks
         self.inverse, rank = _invert_full(full, rcond)
+        self._inv_t = None              # (3 nmap, 3 nmap, ncoupled) copy, made on first use
         # the other pixels: diagonal blocks diag(d), whose eigenvalues are d
         d = np.abs(diag)
         d[:, self.coupled] = 0.0
@@ -561,7 +562,20 @@ class CoupledBlockPreconditioner(Operator):
         v = a.reshape(3 * self.nmap, self.n)                 # row 3m + i
         y = self.inverse_diag * v
         c = self.coupled
-        y[:, c] = np.einsum("pij,jp->ip", self.inverse, v[:, c])
+        if c.size:
+            # y_i = Σ_j inv_ij v_j, one vector operation per (i, j) over the pixels (an
+            # einsum over the pixel axis is ~10x slower at nside 256)
+            if self._inv_t is None:
+                self._inv_t = np.ascontiguousarray(self.inverse.transpose(1, 2, 0))
+            vc = v if c.size == self.n else v[:, c]
+            yc = np.zeros_like(vc)
+            for i in range(3 * self.nmap):
+                for j in range(3 * self.nmap):
+                    yc[i] += self._inv_t[i, j] * vc[j]
+            if c.size == self.n:
+                y = yc
+            else:
+                y[:, c] = yc
         y = y.reshape(self.nmap, 3, self.n)
         if self.stokes_axis == -1:
             y = np.ascontiguousarray(y.transpose(0, 2, 1))

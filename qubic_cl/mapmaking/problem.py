@@ -123,6 +123,55 @@ class QubicBlock:
         tod_dev = acq.forward_device_batch(acq.maps_to_device_batch(self._to_acq_batch(M)), k)
         return self._transpose_invn_batch(tod_dev, k, M.shape[1])
 
+    # --- straight from / to the unknowns' pixels (no convolution) ----------------------
+    # Same values as unpacking to full-sky float64 maps first (the host part of an
+    # iteration without its two largest arrays): the unknowns are cast to the device
+    # precision as the full-sky path does, and the Hᵀ window is read at the unknowns.
+    def _packed_to_device(self, X, pixels):
+        """(k, nmaps, 3, n) unknowns → device maps (nmap, npix, k, 4) of the batched
+        kernels (k = None: (nmaps, 3, n) → (nmap, npix, 4) of the single ones)."""
+        acq = self.acq
+        with acq.device.timed("transfers"):
+            if X.ndim == 3:
+                il = np.zeros((acq.nmap, acq.npix, 4), acq.dtype)
+                il[:, pixels, :3] = X.transpose(0, 2, 1)
+            else:
+                il = np.zeros((acq.nmap, acq.npix, X.shape[0], 4), acq.dtype)
+                il[:, pixels, :, :3] = X.transpose(1, 3, 0, 2)
+            return acq.device.to_device(il)
+
+    def _window_to_packed(self, window, pixels):
+        """Hᵀ window (nmap, npix_acc, [k,] 4) → (k, nmaps, 3, n) (or (nmaps, 3, n)) at the
+        unknowns, zero outside the window, in the device precision then float64."""
+        acq = self.acq
+        with acq.device.timed("transfers"):
+            idx = pixels - acq.pix0
+            inside = np.flatnonzero((idx >= 0) & (idx < acq.npix_acc))
+            w = window[:, idx[inside], ..., :3].astype(acq.dtype)
+            if window.ndim == 3:
+                out = np.zeros((acq.nmap, 3, pixels.size))
+                out[..., inside] = w.transpose(0, 2, 1)
+            else:
+                out = np.zeros((window.shape[2], acq.nmap, 3, pixels.size))
+                out[..., inside] = w.transpose(2, 0, 3, 1)
+            return out
+
+    def hthn_packed(self, x, pixels) -> np.ndarray:
+        """Hᵀ N⁻¹ H on the unknowns: (nmaps, 3, n) on the sorted RING ``pixels`` →
+        (nmaps, 3, n) (no convolution)."""
+        acq = self.acq
+        tod_dev = acq.forward_device(self._packed_to_device(x, pixels), self._model_dev)
+        ntod = self.invn.apply_device(tod_dev, out=self._ntod_dev)
+        return self._window_to_packed(acq.transpose_device(ntod).get(), pixels)
+
+    def hthn_packed_batch(self, X, pixels) -> np.ndarray:
+        """:meth:`hthn_packed` of each of k stacked unknowns (k, nmaps, 3, n), one kernel
+        pass for all k."""
+        acq, k = self.acq, X.shape[0]
+        tod_dev = acq.forward_device_batch(self._packed_to_device(X, pixels), k)
+        ntod = self.invn.apply_device_batch(tod_dev, k)
+        return self._window_to_packed(acq.transpose_device_batch(ntod, k).get(), pixels)
+
     def rhs_batch(self, nmaps, tods) -> np.ndarray:
         """Cᵀ Hᵀ N⁻¹ dᵢ of k TOD sets ``tods`` (k, ndet, nsamp) [W] (no sky fixed outside
         the unknowns)."""
@@ -162,11 +211,15 @@ class SpectralImagingProblem:
         self.napply = 0
 
     def A(self, x) -> np.ndarray:
-        full = self.pixels.unpack(x)
-        out = np.zeros_like(full)
+        x = np.asarray(x, np.float64)
+        y = np.zeros(self.shape)
+        full = None
         for blk in self.blocks:
-            out[blk.map_slice] += blk.hthn(full[blk.map_slice])
-        y = self.pixels.pack(out)
+            if blk.conv is None:
+                y[blk.map_slice] += blk.hthn_packed(x[blk.map_slice], self.pixels.pixels)
+            else:                               # the healpy kernels need full-sky maps
+                full = self.pixels.unpack(x) if full is None else full
+                y[blk.map_slice] += self.pixels.pack(blk.hthn(full[blk.map_slice]))
         if self.ext_weight is not None:
             y += self.ext_weight * x
         self.napply += 1
@@ -175,12 +228,16 @@ class SpectralImagingProblem:
     def A_batch(self, X) -> np.ndarray:
         """A applied to each of the stacked unknowns X (k, nmaps, 3, n), one batched kernel
         pass per band; each column equals :meth:`A` of it."""
-        X = np.asarray(X)
-        full = self.pixels.unpack(X)
-        out = np.zeros_like(full)
+        X = np.asarray(X, np.float64)
+        Y = np.zeros(X.shape)
+        full = None
         for blk in self.blocks:
-            out[:, blk.map_slice] += blk.hthn_batch(full[:, blk.map_slice])
-        Y = self.pixels.pack(out)
+            if blk.conv is None:
+                Y[:, blk.map_slice] += blk.hthn_packed_batch(X[:, blk.map_slice],
+                                                             self.pixels.pixels)
+            else:
+                full = self.pixels.unpack(X) if full is None else full
+                Y[:, blk.map_slice] += self.pixels.pack(blk.hthn_batch(full[:, blk.map_slice]))
         if self.ext_weight is not None:
             Y += self.ext_weight * X
         self.napply += X.shape[0]

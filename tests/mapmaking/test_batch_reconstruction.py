@@ -36,6 +36,13 @@ def test_batched_system_equals_single_systems(nrec, convolution):
     AX = problem.A_batch(X)
     for x, ax in zip(X, AX):
         assert np.array_equal(ax, problem.A(x))
+        # the packed path (no full-sky host maps) gives the full-sky path's values
+        full = problem.pixels.unpack(x)
+        ref = np.zeros_like(full)
+        for blk in problem.blocks:
+            ref[blk.map_slice] += blk.hthn(full[blk.map_slice])
+        ref = problem.pixels.pack(ref) + problem.ext_weight * x
+        assert np.array_equal(ax, ref)
     data = [[np.asarray(s.tods()[b][0], np.float64) for b in cfg.bands.bands] for s in sims]
     ext = [sys_.problem.pixels.unpack(sys_.problem.ext_maps) for sys_ in systems]
     B = problem.b_batch(data, ext)
