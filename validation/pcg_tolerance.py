@@ -13,7 +13,8 @@ tolerance a Monte-Carlo needs is the largest residual whose error stays below
     .venv/bin/python validation/pcg_tolerance.py --nside 64 --ndet 124 --npointings 600
 
 Writes ``pcg_tolerance.json`` and ``pcg_tolerance.png`` into ``--out`` and prints the table
-with the time of each stage.
+with the time of each stage. Each finished nrec is kept in ``pcg_tolerance.partial.json``:
+the same command resumes a killed study.
 """
 from __future__ import annotations
 
@@ -85,12 +86,23 @@ def main():
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
+    partial = out / "pcg_tolerance.partial.json"
+    conf = {"nside": args.nside, "ndet": args.ndet, "npointings": args.npointings,
+            "tol_ref": args.tol_ref}
+    if partial.is_file():                    # a killed study resumes: finished nrec kept
+        old = json.loads(partial.read_text())
+        if isinstance(old, dict) and old.get("config") == conf:
+            results = [r for r in old["results"] if r["nrec"] in args.nrec]
+            print(f"resuming: nrec {[r['nrec'] for r in results]} already in {partial}")
     for nrec in args.nrec:
+        if any(r["nrec"] == nrec for r in results):
+            continue
         cfg = SimulationConfig(nside=args.nside)
         cfg.instrument.ndet, cfg.pointing.npointings = args.ndet, args.npointings
         cfg.bands.nrec = nrec
         results.append(study(cfg.validate(), args.tol_ref))
-        save_text(out / "pcg_tolerance.partial.json", json.dumps(results, indent=1))
+        save_text(partial, json.dumps({"config": conf, "results": results}, indent=1))
+    results.sort(key=lambda r: r["nrec"])
     print(f"\nmap error / noise RMS per pixel on the patch (max over maps and I, Q, U), "
           f"nside {args.nside}, {args.ndet} detectors x {args.npointings} pointings")
     head = f"{'residual':>9}" + "".join(f"  {'nrec ' + str(r['nrec']):>16}" for r in results)
