@@ -327,6 +327,8 @@ def _forecast(args):
         for w in f.get("warnings", []):
             print(f"    warning: {w}")
     print(f"wrote {out / 'report.md'}")
+    for md in sorted(out.glob("noise_nrec*/noise_budget.md")):
+        print(f"noise budget: {md}")
     return 0
 
 

@@ -22,6 +22,10 @@ already there (a killed run resumes; nothing finished is recomputed):
   fit far from ndof, chain too short), also logged.
 * ``report.md`` and ``forecast.json`` (``analysis.report``): the table of σ(r) per case
   and their ordering.
+* ``noise_nrec<n>/noise_budget.md`` and ``noise_budget.json`` (``analysis.noise_budget``):
+  NEP → NET → the depth of an ideal imager against the measured depth and N_ℓ^BB of the
+  noise maps (the N_ℓ^BB are the auto-spectra of the case spectra above, not recomputed);
+  rewritten at every run.
 
 Planck-like maps of the likelihood (cases 3, 4): for channel c, the sky at the nominal
 frequency (the frequency the model uses; the reference band-averages over ν(1 ± 0.1)),
@@ -286,6 +290,25 @@ def _pair_labels(labels):
     return [f"{short[i]}×{short[j]}" for i, j in spectrum_pairs(len(labels))]
 
 
+def _write_budget(cfg, nrec, noise, case_number, sp, out, log):
+    """The noise budget of the nrec Monte-Carlo, with the noise auto-spectra of case
+    ``case_number``'s spectra (the QUBIC maps come first)."""
+    from .noise_budget import noise_budget, write_noise_budget
+    from .spectra import spectrum_pairs
+    nmaps = noise["maps"].shape[1]
+    pairs = spectrum_pairs(len(sp["labels"]))
+    auto = [pairs.index((i, i)) for i in range(nmaps)]
+    spectra = {"ell_eff": sp["ell_eff"], "bb": np.asarray(sp["noise"])[:, auto],
+               "source": f"forecast case {case_number} spectra"}
+    budget = noise_budget(cfg, noise, nrec, spectra=spectra)
+    md, _ = write_noise_budget(budget, out / f"noise_nrec{nrec}")
+    for b in budget["bands"]:
+        ratios = [m["ratio_QU"] for m in budget["maps"] if m["band"] == b["band"]]
+        log(f"  noise budget nrec {nrec}, {b['band']} GHz: ideal Q/U depth "
+            f"{b['ideal_depth_QU']:.3g} µK·arcmin, measured / ideal "
+            + ", ".join("-" if r is None else f"{r:.3g}" for r in ratios) + f" ({md})")
+
+
 def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
                  log=print) -> dict:
     """Run (or resume) the chain for ``cases``; returns {case: fit summary} and writes
@@ -303,6 +326,7 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
         t0 = time.perf_counter()
         results = {}
         noise = {}
+        noise_spectra = {}
         for c in cases:
             case = CASES[c]
             cc = case_config(cfg, case)
@@ -312,7 +336,10 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
                 noise[nrec] = noise_maps(cfg, nrec, out, progress, log)
             sky = _sky_reconstruction(cfg, case, out, log)
             sp = _case_spectra(cfg, case, out, noise[nrec], sky, progress, log)
+            noise_spectra.setdefault(nrec, (c, sp))
             results[c] = _fit_case(cfg, case, sp, out, log)
+        for nrec, (c, sp) in sorted(noise_spectra.items()):
+            _write_budget(cfg, nrec, noise[nrec], c, sp, out, log)
         report = write_report(cfg, out)
         log(f"forecast of case(s) {', '.join(map(str, cases))} in {time.perf_counter() - t0:.0f} s;"
             f" report: {report}")

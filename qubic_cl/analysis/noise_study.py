@@ -13,8 +13,12 @@ noise_nrec<n>/``) give, on the patch (seenpix):
   band anti-correlated, Stokes parameters uncorrelated).
 
 Writes ``noise_nrec<n>/correlations.npz`` (theta [deg], C, C_err (nmaps, 3, nθ), zero
-[deg] (nmaps, 3), R, R_err (3·nmaps, 3·nmaps), labels, nus [Hz]) and the figures
-``ctheta.png`` and ``band_correlation.png``.
+[deg] (nmaps, 3), R, R_err (3·nmaps, 3·nmaps), labels, nus [Hz]), the figures
+``ctheta.png`` and ``band_correlation.png``, and the noise budget
+(``analysis.noise_budget``: NEP → NET → ideal depth against the measured depth and
+N_ℓ^BB of the maps) ``noise_budget.md`` and ``noise_budget.json``; its N_ℓ^BB reuse the
+forecast's noise spectra of that nrec when they are in ``out`` (NaMaster workspaces
+otherwise cached in ``out/workspaces``, shared with the forecast).
 """
 from __future__ import annotations
 
@@ -52,6 +56,7 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
     from .cases import check_nrec
     from .correlations import angular_correlation, band_correlation_matrix, first_zero_crossing
     from .montecarlo import check_output_folder, noise_maps
+    from .noise_budget import forecast_noise_spectra, noise_budget, write_noise_budget
     cfg.validate()
     nrecs = sorted({int(n) for n in nrecs})
     for n in nrecs:
@@ -85,11 +90,18 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
             # Stokes × Stokes of the same sub-band: off-diagonal blocks of R
             cross = [R[s * nmaps + i, t * nmaps + i] for i in range(nmaps)
                      for s in range(3) for t in range(s + 1, 3)]
+            spectra = forecast_noise_spectra(cfg, out, n, nmaps, maps.shape[0])
+            budget = noise_budget(cfg, data, n, spectra=spectra,
+                                  cache_dir=out / "workspaces")
+            files = write_noise_budget(budget, folder)
             results[n] = {"nus_GHz": [float(x) / 1e9 for x in nus], "zero_deg": zero.tolist(),
                           "neighbour_correlation_IQU": neigh.tolist(),
                           "max_abs_stokes_correlation": float(np.max(np.abs(cross))),
+                          "budget": budget,
                           "files": [str(folder / x) for x in
-                                    ("correlations.npz", "ctheta.png", "band_correlation.png")]}
+                                    ("correlations.npz", "ctheta.png", "band_correlation.png")]
+                          + [str(f) for f in files]}
+            _log_budget(budget, log)
             log(f"  nrec {n}: first zero of C(θ) [deg], I/Q/U per map: " + "; ".join(
                 f"{nu / 1e9:.0f} GHz " + "/".join(f"{z:.1f}" for z in zrow)
                 for nu, zrow in zip(nus, zero)))
@@ -98,3 +110,15 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
                     "/".join(f"{v:+.2f}" for v in neigh) + "; largest |Stokes x Stokes| "
                     f"correlation {results[n]['max_abs_stokes_correlation']:.2f}")
         return results
+
+
+def _log_budget(budget: dict, log):
+    """One line per band: ideal depth, measured Q/U depth and their ratio."""
+    def g(x):
+        return "-" if x is None else f"{x:.3g}"
+    for b in budget["bands"]:
+        ms = [m for m in budget["maps"] if m["band"] == b["band"]]
+        log(f"  noise budget {b['band']} GHz: NET {g(b['net_det']['mean'])} µK√s per "
+            f"detector, ideal depth Q/U {g(b['ideal_depth_QU'])} µK·arcmin; measured "
+            + ", ".join(g((m["depth"][1] + m["depth"][2]) / 2) for m in ms)
+            + " µK·arcmin (× " + ", ".join(g(m["ratio_QU"]) for m in ms) + ")")
