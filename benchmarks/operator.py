@@ -5,7 +5,8 @@ peak-evaluations per second (one evaluation = one detector × sample × sub-freq
 kept peak) for 992 detectors × {1 000, 10 000} samples, nside 256, kmax 8,
 fraction {0.99, 1.0}, nsub {1, 4} (150 GHz band, trapezoid nodes), float32 and float64,
 random pointing; then the same for each scanning strategy (random, repeat with 3 HWP
-angles per direction, sweeping with 1 s samples) at fraction 0.99, nsub 1; the
+angles per direction — grouped kernels, and the generic ones for comparison —, sweeping
+with 1 s samples) at fraction 0.99, nsub 1, with throughputs relative to random; the
 stored-matrix baseline (scipy CSR built by the NumPy twin, interleaved IQU columns,
 float32 values, one thread) with its build time and size; and the peak memory of
 processes applying H and Hᵀ at 10 000 and 100 000 samples, minus the TOD itself.
@@ -44,12 +45,13 @@ def pointing(strategy, nsamp):
     raise ValueError(strategy)
 
 
-def operator(nsamp, fraction, nsub, dtype, strategy="random"):
+def operator(nsamp, fraction, nsub, dtype, strategy="random", grouping=True):
     inst = QubicInstrument(150, kmax=8, fraction=fraction)
     p = pointing(strategy, nsamp)
     if nsub == 1:
-        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype)
-    return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype)
+        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype, grouping=grouping)
+    return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype,
+                                     grouping=grouping)
 
 
 def best_time(f, repeat):
@@ -140,19 +142,26 @@ def main():
                           f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
                           f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
                     del H
-    print("\nby scanning strategy (fraction 0.99, nsub 1):")
-    head = (f"{'pointing':>9} {'nsamp':>6} {'dtype':>7} {'evals':>9} "
-            f"{'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6}")
+    print("\nby scanning strategy (fraction 0.99, nsub 1; repeat: grouped kernels, "
+          "repeat-gen: grouping off; /rand: against random, same nsamp and dtype):")
+    head = (f"{'pointing':>10} {'nsamp':>6} {'dtype':>7} {'evals':>9} "
+            f"{'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6} "
+            f"{'H/rand':>6} {'HT/rand':>7}")
     print(head)
     print("-" * len(head))
+    rows = (("random", "random", True), ("repeat", "repeat", True),
+            ("repeat-gen", "repeat", False), ("sweeping", "sweeping", True))
     for nsamp in ((1000,) if args.quick else (1000, 10000)):
-        for strategy in ("random", "repeat", "sweeping"):
-            for dtype in (np.float32, np.float64):
-                H = operator(nsamp, 0.99, 1, dtype, strategy)
+        for dtype in (np.float32, np.float64):
+            for label, strategy, grouping in rows:
+                H = operator(nsamp, 0.99, 1, dtype, strategy, grouping)
                 f, t = time_operator(H, 2 if nsamp > 1000 else 3)
-                print(f"{strategy:>9} {H.nsamp:>6} {np.dtype(dtype).name:>7} "
+                if strategy == "random":
+                    rand = (f, t)
+                print(f"{label:>10} {H.nsamp:>6} {np.dtype(dtype).name:>7} "
                       f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
-                      f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
+                      f"{f / csr_f:>6.2f} {t / csr_t:>6.2f} "
+                      f"{f / rand[0]:>6.2f} {t / rand[1]:>7.2f}", flush=True)
                 del H
     print("\nmemory (992 det, float32, fraction 0.99, nsub 1; peak RSS of a fresh process):")
     for nsamp in ((10000,) if args.quick else (10000, 100000)):

@@ -22,7 +22,7 @@ from ..pointing import Pointing
 from .core import Operator
 
 __all__ = ["Acquisition", "DualBandOperator", "polychromatic_acquisition",
-           "dual_band_operator", "TRANSPOSE_MODES"]
+           "dual_band_operator", "repeat_structure", "TRANSPOSE_MODES"]
 
 TRANSPOSE_MODES = ("deterministic", "atomic")
 
@@ -44,11 +44,19 @@ class Acquisition(Operator):
         order, bit-identical run to run on a given device) or 'atomic' (compare-and-swap
         additions, for GPUs, not bit-reproducible). Map sums are accumulated in float64
         whenever the device supports it.
+    grouping : exploit repeated directions (default True). When the rotations repeat
+        with a period S (sample t = i + h·S is copy h of direction i, every copy with
+        the same R_t bit for bit: the ``repeat`` strategy, S = n_r, one copy per HWP
+        angle), the grouped kernels evaluate each peak's pixel, 2ψ and gather (H) or
+        scatter (Hᵀ) once per direction for all its copies (kernels/projection.cl).
+        Results then differ from the generic kernels at rounding level only (another,
+        still deterministic, order of the sums). ``period``, ``ncopy`` and ``grouped``
+        tell what was found; False forces the generic kernels.
     """
 
     def __init__(self, instrument: QubicInstrument, pointing: Pointing, nside: int, nu, dnu,
                  map_index=None, dtype=np.float32, transpose: str = "deterministic",
-                 device=None):
+                 device=None, grouping: bool = True):
         if not isinstance(instrument, QubicInstrument):
             raise TypeError("instrument: expected a QubicInstrument")
         if not isinstance(pointing, Pointing):
@@ -83,6 +91,7 @@ class Acquisition(Operator):
         self.nsamp_pad = -(-self.nsamp // self.samples_per_item) * self.samples_per_item
         #: dtype of the Hᵀ map accumulators (float64 when the device has it)
         self.acc_dtype = self.device.acc_dtype(self.dtype)
+        self.grouping = bool(grouping)
         self._prepare()
 
     # --- host-side, time-independent preparation ------------------------------------
@@ -94,6 +103,10 @@ class Acquisition(Operator):
         a4 = np.radians(4 * self.pointing.angle_hwp)
         rot[9, :self.nsamp], rot[10, :self.nsamp] = np.cos(a4), np.sin(a4)
         rot[:, self.nsamp:] = rot[:, self.nsamp - 1:self.nsamp]   # padding: any valid sample
+        #: period S of the repeated directions and copies per direction G = ⌈nsamp / S⌉
+        #: (0 and 1 when none, or grouping is off); the rotations as the kernels see them
+        self.period, self.ncopy = repeat_structure(rot[:9, :self.nsamp].astype(dt)) \
+            if self.grouping else (0, 1)
         nf = self.nu.size
         weight = np.empty((self.ndet, nf))
         counts = np.empty((self.ndet, nf), np.int64)
@@ -168,9 +181,48 @@ class Acquisition(Operator):
         return pix0, int(start[r1] + count[r1] - pix0)
 
     @property
+    def grouped(self) -> bool:
+        """Whether the projections run the grouped kernels (repeated directions)."""
+        return self.period > 0
+
+    @property
     def nitems(self) -> int:
-        """Work-items of one projection launch: (detector, sample block) pairs."""
+        """Work-items of one projection launch: (detector, sample block) pairs, or
+        (detector, block of directions) pairs for the grouped kernels."""
+        if self.grouped:
+            return self.ndet * (-(-self.period // self.samples_per_item))
         return self.ndet * self.nsamp_pad // self.samples_per_item
+
+    def group_args(self) -> list:
+        """The arguments the grouped kernels take after ``kernel_args``: nsamp, period,
+        copies per direction."""
+        return [np.int32(self.nsamp), np.int32(self.period), np.int32(self.ncopy)]
+
+    def _args(self) -> list:
+        """Leading arguments of the projection kernels this acquisition runs."""
+        return self.kernel_args() + (self.group_args() if self.grouped else [])
+
+    def _name(self, name: str) -> str:
+        """project_<x> → project_<x> or, grouped, its project_..._grouped... twin."""
+        if not self.grouped:
+            return name
+        return {"project_forward": "project_forward_grouped",
+                "project_forward_batch": "project_forward_grouped_batch",
+                "project_transpose_partial": "project_transpose_grouped_partial",
+                "project_transpose_atomic": "project_transpose_grouped_atomic",
+                "project_transpose_partial_batch": "project_transpose_grouped_partial_batch",
+                "project_transpose_atomic_batch": "project_transpose_grouped_atomic_batch",
+                }[name]
+
+    def local_columns(self) -> int:
+        """Columns one launch of a grouped batched kernel can hold in its __local
+        accumulators (3·samples_per_item reals per column and work-item)."""
+        per = 3 * self.samples_per_item * self.dtype.itemsize
+        return max(1, int(self.device.device.local_mem_size) // per)
+
+    def _scratch(self, kc):
+        import pyopencl as cl
+        return cl.LocalMemory(3 * self.samples_per_item * self.dtype.itemsize * kc)
 
     def kernel_args(self) -> list:
         """The leading arguments every projection kernel takes (the device-side
@@ -196,9 +248,9 @@ class Acquisition(Operator):
         dev = self.device
         if tod_dev is None:
             tod_dev = dev.empty((self.ndet, self.nsamp_pad), self.dtype)
-        k = dev.kernel(self.dtype, "project_forward")
+        k = dev.kernel(self.dtype, self._name("project_forward"))
         with dev.timed("kernels"):
-            k(dev.queue, (self.nitems,), None, *self.kernel_args(), maps_dev.data, tod_dev.data)
+            k(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data, tod_dev.data)
         return tod_dev
 
     def transpose_device(self, tod_dev):
@@ -216,17 +268,17 @@ class Acquisition(Operator):
         window = (np.int32(self.pix0), np.int32(self.npix_acc))
         if self.transpose_mode == "atomic":
             out.fill(0)
-            k = dev.kernel(self.dtype, "project_transpose_atomic")
+            k = dev.kernel(self.dtype, self._name("project_transpose_atomic"))
             k(dev.queue, (self.nitems,), None,
-              *self.kernel_args(), tod_dev.data, out.data, *window)
+              *self._args(), tod_dev.data, out.data, *window)
             return out
         nq = self.npartials()
         part = getattr(self, "_partials", None)
         if part is None or part.shape[0] != nq:
             part = self._partials = dev.empty((nq, n), self.acc_dtype)
         # the kernel zeroes the partials
-        k = dev.kernel(self.dtype, "project_transpose_partial")
-        k(dev.queue, (nq,), (1,), *self.kernel_args(), tod_dev.data, part.data,
+        k = dev.kernel(self.dtype, self._name("project_transpose_partial"))
+        k(dev.queue, (nq,), (1,), *self._args(), tod_dev.data, part.data,
           np.int32(self.nmap), *window)
         r = dev.kernel(self.dtype, "reduce_partials")
         r(dev.queue, (n,), None, part.data, np.int32(nq), np.int64(n), out.data)
@@ -327,24 +379,40 @@ class Acquisition(Operator):
         if tod_dev is None:
             tod_dev = dev.empty((k, self.ndet, self.nsamp_pad), self.dtype)
         # k = 1: the batched layouts are the single ones; the single kernel keeps its
-        # sums in registers (the batched one accumulates in the output rows)
-        name, extra = ("project_forward", ()) if k == 1 else \
-            ("project_forward_batch", (np.int32(k),))
-        kern = dev.kernel(self.dtype, name)
+        # sums in registers (the batched one accumulates in the output rows, or the
+        # grouped one in __local memory, in passes of local_columns() columns)
+        if k == 1:
+            kern = dev.kernel(self.dtype, self._name("project_forward"))
+            with dev.timed("kernels"):
+                kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
+                     tod_dev.data)
+            return tod_dev
+        kern = dev.kernel(self.dtype, self._name("project_forward_batch"))
         with dev.timed("kernels"):
-            kern(dev.queue, (self.nitems,), None, *self.kernel_args(), maps_dev.data,
-                 tod_dev.data, *extra)
+            if not self.grouped:
+                kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
+                     tod_dev.data, np.int32(k))
+                return tod_dev
+            kl = self.local_columns()
+            for c0 in range(0, k, kl):
+                kp = min(kl, k - c0)
+                kern(dev.queue, (self.nitems,), (1,), *self._args(), maps_dev.data,
+                     tod_dev.data, np.int32(k), np.int32(c0), np.int32(kp), self._scratch(kp))
         return tod_dev
 
     def batch_columns_per_pass(self, k, max_partial_bytes=None) -> int:
         """Columns the deterministic ``transpose_device_batch`` handles per kernel pass:
         all k unless the partial maps, npartials() × nmap × npix_acc × k × 4 accumulators,
-        exceed one allocation of the device (or ``max_partial_bytes``)."""
+        exceed one allocation of the device (or ``max_partial_bytes``), or, grouped, the
+        columns exceed ``local_columns``."""
         k = self._check_k(k)
         limit = self.device.max_alloc if max_partial_bytes is None else \
             min(int(max_partial_bytes), self.device.max_alloc)
         per_col = self.npartials() * self.nmap * self.npix_acc * 4 * self.acc_dtype.itemsize
-        return int(max(1, min(k, limit // per_col)))
+        kc = max(1, min(k, limit // per_col))
+        if self.grouped:
+            kc = min(kc, self.local_columns())
+        return int(kc)
 
     def transpose_device_batch(self, tod_dev, k, max_partial_bytes=None):
         """Hᵀ on k columns: device TOD (k, ndet, nsamp_pad), zero in the padding → device
@@ -368,9 +436,17 @@ class Acquisition(Operator):
         window = (np.int32(self.pix0), np.int32(self.npix_acc))
         if self.transpose_mode == "atomic":
             out = dev.zeros((self.nmap, self.npix_acc, k, 4), self.acc_dtype)
-            kern = dev.kernel(self.dtype, "project_transpose_atomic_batch")
-            kern(dev.queue, (self.nitems,), None, *self.kernel_args(), tod_dev.data,
-                 np.int32(k), out.data, *window)
+            kern = dev.kernel(self.dtype, self._name("project_transpose_atomic_batch"))
+            if not self.grouped:
+                kern(dev.queue, (self.nitems,), None, *self._args(), tod_dev.data,
+                     np.int32(k), out.data, *window)
+                return out
+            kl = self.local_columns()
+            for c0 in range(0, k, kl):
+                kp = min(kl, k - c0)
+                kern(dev.queue, (self.nitems,), (1,), *self._args(), tod_dev.data,
+                     np.int32(k), np.int32(c0), np.int32(kp), out.data, *window,
+                     self._scratch(kp))
             return out
         out = dev.empty((self.nmap, self.npix_acc, k, 4), self.acc_dtype)
         nq = self.npartials()
@@ -380,12 +456,13 @@ class Acquisition(Operator):
         if part is None or part.shape != (nq, n):
             self._partials_batch = None
             part = self._partials_batch = dev.empty((nq, n), self.acc_dtype)
-        kern = dev.kernel(self.dtype, "project_transpose_partial_batch")
+        kern = dev.kernel(self.dtype, self._name("project_transpose_partial_batch"))
         for c0 in range(0, k, kc):
             kp = min(kc, k - c0)
             npass = nrow * kp * 4          # the kernel zeroes the partials
-            kern(dev.queue, (nq,), (1,), *self.kernel_args(), tod_dev.data, np.int32(c0),
-                 np.int32(kp), part.data, np.int32(self.nmap), *window)
+            extra = (self._scratch(kp),) if self.grouped else ()
+            kern(dev.queue, (nq,), (1,), *self._args(), tod_dev.data, np.int32(c0),
+                 np.int32(kp), part.data, np.int32(self.nmap), *window, *extra)
             if kp == k:
                 r = dev.kernel(self.dtype, "reduce_partials")
                 r(dev.queue, (npass,), None, part.data, np.int32(nq), np.int64(npass),
@@ -435,9 +512,28 @@ class Acquisition(Operator):
         if first_only and self.nu.size > 1:
             acq = Acquisition(self.instrument, self.pointing, self.nside, self.nu[:1],
                               self.dnu[:1], dtype=self.dtype,
-                              transpose=self.transpose_mode, device=self.device)
+                              transpose=self.transpose_mode, device=self.device,
+                              grouping=self.grouping)
         maps = acq._apply_transpose(np.ones((self.ndet, self.nsamp)))
         return maps.reshape(acq.nmap, 3, acq.npix)[:, 0].sum(axis=0)
+
+
+def repeat_structure(rot, max_tries: int = 8):
+    """(period S, copies G) of rotations ``rot`` (9, nsamp) that repeat exactly with
+    period S (column t equal to column t − S for every t >= S) with at least two copies
+    of every direction (2 S <= nsamp), G = ⌈nsamp / S⌉; (0, 1) when there is none. The
+    candidates are the first ``max_tries`` columns equal to column 0; the smallest
+    period that holds wins."""
+    rot = np.asarray(rot)
+    n = rot.shape[1]
+    if n < 2:
+        return 0, 1
+    same = np.flatnonzero(np.all(rot[:, 1:n // 2 + 1] == rot[:, :1], axis=0))
+    for s in same[:max_tries] + 1:
+        s = int(s)
+        if np.array_equal(rot[:, s:], rot[:, :n - s]):
+            return s, -(-n // s)
+    return 0, 1
 
 
 def polychromatic_acquisition(instrument: QubicInstrument, pointing: Pointing, nside: int,

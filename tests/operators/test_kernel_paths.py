@@ -4,7 +4,7 @@ On an AVX-512 CPU (PoCL) the projections gather the maps with x86 gather intrins
 built with -DQCL_NO_X86=1 they use the portable OpenCL code (what a GPU runs). Both must
 give the same bits for H, Hᵀ and their batched forms, in float32 and float64, so the
 portable path stays tested on CI. The per-peak table (make_peaks) and the repeat and
-sweeping strategies are exercised too."""
+sweeping strategies are exercised too (repeat runs the grouped kernels)."""
 import numpy as np
 import pytest
 
@@ -55,8 +55,9 @@ def test_portable_path_bit_identical(dtype, portable, pointing, rng):
     assert np.array_equal(H.T(y), Hp.T(y))
 
 
-def test_portable_batch_bit_identical(dtype, portable, rng):
-    H, Hp = pair(dtype, portable)
+@pytest.mark.parametrize("pointing", ["random", "repeat"])
+def test_portable_batch_bit_identical(dtype, portable, pointing, rng):
+    H, Hp = pair(dtype, portable, pointing)
     X = rng.normal(size=(3,) + H.shapein)
     Y = rng.normal(size=(3,) + H.shapeout)
     assert np.array_equal(H.apply_batch(X), Hp.apply_batch(X))
