@@ -65,11 +65,12 @@ def _config(args):
     built-in default), the ``--set`` overrides and ``--out``."""
     from .config import SimulationConfig
     base = None
-    if getattr(args, "small", False):
-        if args.config:
-            raise _UserError("give a config file or --small, not both")
-        from .analysis.cases import small_config
-        base = small_config().to_dict()
+    small, paper = getattr(args, "small", False), getattr(args, "paper", False)
+    if small or paper:
+        if args.config or (small and paper):
+            raise _UserError("give one of: a config file, --small, --paper")
+        from .analysis.cases import paper_config, small_config
+        base = (small_config() if small else paper_config()).to_dict()
     return SimulationConfig.load(args.config, args.set or (), base=base,
                                  output=getattr(args, "out", None))
 
@@ -106,9 +107,14 @@ def _init(args):
     path = Path(args.path)
     if path.exists() and not args.force:
         raise _UserError(f"{path} exists (use --force to overwrite)")
+    if args.small and args.paper:
+        raise _UserError("give --small or --paper, not both")
     if args.small:
         from .analysis.cases import small_config
         cfg, what = small_config(), "the small forecast configuration"
+    elif args.paper:
+        from .analysis.cases import paper_config
+        cfg, what = paper_config(), "the paper-era production configuration"
     else:
         cfg, what = SimulationConfig(), "the default configuration"
     save_text(path, cfg.to_toml())
@@ -162,7 +168,12 @@ def _simulate_steps(args, then_reconstruct: bool = False):
     if then_reconstruct:
         from .mapmaking.pipeline import estimate_memory
         rec_mem = sum(estimate_memory(cfg, est["nsamp"]).values())
-        print(f"reconstruction memory ~{_fmt_bytes(rec_mem)}")
+        m = cfg.mapmaking
+        it = 2 * est["evaluations"] * (m.nsub_out or cfg.bands.nsub) / cfg.bands.nsub \
+            / est["rate"]
+        print(f"reconstruction memory ~{_fmt_bytes(rec_mem)}; PCG ~{it:.0f} s per iteration "
+              f"(H and Hᵀ at the nominal rate, an upper bound: the kernels measure 2-3x "
+              f"faster), at most {m.maxiter} iterations: ≤ {it * m.maxiter / 3600:.1f} h")
         _check_memory(args, rec_mem, "the reconstruction")
     _check_memory(args, est["memory_total"], "the simulation")
     if args.dry_run:
@@ -349,6 +360,9 @@ _HELP = {
            "--set 'mapmaking.estimator=\"none\"'",
     "quiet": "no progress bars",
     "small": "start from the built-in small configuration (the four cases in minutes)",
+    "paper": "start from the paper-era production configuration (spec 9.2: repeat "
+             "pointing, 4998 samples, nsub 12, fraction 1, coverage cut 0.15, PCG 100 "
+             "iterations, 3 years)",
     "memory": "run even when the memory estimate exceeds the memory available",
 }
 
@@ -367,6 +381,7 @@ def _common(p, out_help: str, small: bool = False):
     p.add_argument("config", nargs="?", help=_HELP["config"])
     if small:
         p.add_argument("--small", action="store_true", help=_HELP["small"])
+    p.add_argument("--paper", action="store_true", help=_HELP["paper"])
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=_HELP["set"])
     p.add_argument("--out", help=out_help)
     p.add_argument("--quiet", action="store_true", help=_HELP["quiet"])
@@ -383,6 +398,8 @@ def main(argv=None) -> int:
     i.add_argument("--force", action="store_true", help="overwrite an existing file")
     i.add_argument("--small", action="store_true",
                    help="write the small forecast configuration instead of the default")
+    i.add_argument("--paper", action="store_true",
+                   help="write the paper-era production configuration instead")
     for name, helptext in (("simulate", "simulate dual-band TOD (built-in default config "
                                         "without a file)"),
                            ("run", "simulate, then reconstruct")):

@@ -62,6 +62,32 @@ def test_dry_run_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_paper_preset(tmp_path, capsys):
+    """init --paper writes the paper-era production settings of spec 9.2 (PAPER-ERA
+    column, gotchas 3 and 4); --dry-run of run --paper gives its cost and writes
+    nothing; the presets exclude each other and a config file."""
+    path = tmp_path / "paper.toml"
+    assert main(["init", str(path), "--paper"]) == 0
+    cfg = SimulationConfig.from_toml(path)
+    assert cfg.nside == 256 and cfg.bands.bands == [150, 220]
+    assert cfg.pointing.strategy == "repeat" and cfg.pointing.nhwp_angles == 3
+    assert cfg.bands.nsub == 12 and cfg.instrument.kmax == 8
+    assert cfg.instrument.fraction == 1.0 and cfg.mapmaking.coverage_cut == 0.15
+    assert cfg.mapmaking.maxiter == 100 and cfg.noise.effective_duration == 3.0
+    assert cfg.noise.detector_nep == 4.7e-17 and cfg.analysis.covariance == "paper"
+    assert cfg.analysis.nreal == 20
+    capsys.readouterr()
+    out = tmp_path / "dry"
+    assert main(["run", "--paper", "--out", str(out), "--dry-run", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "repeat pointing (4998 samples)" in text and "nsub 12/band" in text
+    assert "PCG ~" in text and "at most 100 iterations" in text
+    assert not out.exists()
+    assert main(["forecast", "--paper", "--small"]) == 2
+    assert main(["run", str(path), "--paper", "--dry-run"]) == 2
+    assert "give one of" in capsys.readouterr().err
+
+
 def test_config_file(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text("nside = 16\n[pointing]\nstrategy = 'repeat'\nnpointings = 30\n"

@@ -13,6 +13,7 @@ import copy
 from dataclasses import dataclass
 
 __all__ = ["CASES", "PAPER_ORDER", "PAPER_SIGMA_R", "Case", "case_config", "check_nrec", "fiducial",
+           "paper_config",
            "parameter_config", "small_config"]
 
 
@@ -56,6 +57,29 @@ def small_config():
     cfg.mapmaking.tol, cfg.mapmaking.maxiter = 1e-6, 400
     a = cfg.analysis
     a.nreal, a.nlb, a.covariance = 16, 20, "knox"
+    return cfg.validate()
+
+
+def paper_config():
+    """The paper-era production settings (spec 9.2, PAPER-ERA column; gotchas 3 and 4).
+
+    Repeat pointing (1666 directions × HWP 0°, 30°, 60°: ``npointings`` 5000 → 4998
+    samples), nsub 12 per band, kmax 8 with fraction 1.0 (the params said 0.99, but the
+    paper-era code did not forward it: 87 / 190 peaks per detector at 150 / 220 GHz),
+    coverage cut 0.15, 3 years, nside 256, and the PCG stopped at 100 iterations as there
+    (tolerance 1e-12, Monte-Carlo solves included). The likelihood is the reference's
+    (``analysis.covariance = "paper"``: 20 realisations, f_sky 0.015, pinv).
+    """
+    from ..config import SimulationConfig
+    cfg = SimulationConfig(nside=256, precision="float32", output="qubic_cl_paper")
+    cfg.pointing.strategy, cfg.pointing.npointings = "repeat", 5000
+    cfg.bands.nsub = 12
+    cfg.instrument.kmax, cfg.instrument.fraction = 8, 1.0
+    cfg.noise.effective_duration = 3.0
+    m = cfg.mapmaking
+    m.coverage_cut, m.maxiter, m.tol, m.mc_tol = 0.15, 100, 1e-12, 1e-12
+    a = cfg.analysis
+    a.nreal, a.covariance = 20, "paper"
     return cfg.validate()
 
 

@@ -107,7 +107,7 @@ def estimate(cfg: SimulationConfig) -> dict:
     return {"nsamp": nsamp, "evaluations": evals, "memory": mem,
             "memory_total": sum(mem.values()),
             "seconds": evals / rate + host_sky + nbands * nsub * npix / 786432 * 0.2,
-            "device": dev.name}
+            "rate": rate, "device": dev.name}
 
 
 def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print) -> Simulation:
