@@ -139,7 +139,7 @@ CLI_CASES = [
      ["sim"]),
     ("fit-case", ["fit", "--out", W("fc"), "--case", "7"], "case", ["fc"]),
     ("noise-nrec", ["noise", "--out", W("fc"), "--nrec", "9"], "nrec", ["fc"]),
-    ("small-and-config", ["forecast", W("text.txt"), "--small"], "not both", []),
+    ("small-and-config", ["forecast", W("text.txt"), "--small"], "give one of", []),
 ]
 
 
