@@ -10,6 +10,7 @@ from .cases import (
     case_config,
     check_nrec,
     fiducial,
+    paper_config,
     parameter_config,
     small_config,
 )
@@ -21,6 +22,7 @@ from .correlations import (
 )
 from .covmat import (
     PAPER_FSKY,
+    InverseCovariance,
     check_sizes,
     cholesky,
     covariance,
@@ -42,6 +44,7 @@ from .montecarlo import (
     realization_seeds,
     run_noise_realizations,
 )
+from .noise_budget import noise_budget, write_noise_budget
 from .noise_study import neighbour_correlation, noise_characterisation
 from .priors import Parameter, ParameterSet
 from .report import write_report
@@ -56,13 +59,16 @@ from .spectra import (
 )
 
 __all__ = ["CASES", "PAPER_FSKY", "PAPER_ORDER", "PAPER_SIGMA_R", "PARAM_DEFAULTS", "PARAM_NAMES",
-           "Binning", "Case", "CrossSpectra", "FisherResult", "GaussianLikelihood", "Parameter",
+           "Binning", "Case", "CrossSpectra", "FisherResult", "GaussianLikelihood",
+           "InverseCovariance", "Parameter",
            "ParameterSet", "SampleResult", "SkyModel", "angular_correlation",
            "band_correlation_matrix", "band_labels", "case_config", "check_nrec",
            "check_output_folder", "check_sizes", "cholesky", "covariance", "data_vector",
            "effective_fsky", "fiducial", "first_zero_crossing", "fisher", "full_from_upper",
            "load_realizations", "make_mask", "neighbour_correlation", "noise_characterisation",
-           "noise_config", "noise_covariance", "noise_maps", "parameter_config", "positive_spectra",
+           "noise_budget", "noise_config", "noise_covariance", "noise_maps", "paper_config",
+           "parameter_config", "positive_spectra",
            "realization_seeds", "reference_ell_eff", "run_forecast", "run_noise_realizations",
            "sample", "sample_variance_covariance", "small_config", "spectra_covariance",
-           "spectrum_pairs", "tophat_windows", "upper_triangle", "write_report"]
+           "spectrum_pairs", "tophat_windows", "upper_triangle", "write_noise_budget",
+           "write_report"]
