@@ -115,16 +115,25 @@ def main():
                          if row else " " * 16)
         if any(c.strip() for c in cells):
             print(f"{level:9.0e}" + "".join(f"  {c:>16}" for c in cells))
-    ok = [max((x["residual"] for x in r["rows"] if all(
-        y["max_error_over_noise"] < args.target for y in r["rows"]
-        if y["residual"] <= x["residual"])), default=None) for r in results]
-    choice = min((t for t in ok if t is not None), default=None)
-    print(f"\nlargest residual with error < {args.target:.0%} of the noise RMS: "
-          + ", ".join(f"nrec {r['nrec']}: {t:g}" for r, t in zip(results, ok) if t)
-          + (f" -> Monte-Carlo tolerance {choice:g}" if choice else ""))
+    def largest_ok(r, stokes):
+        def err(row):
+            return max(e[s] for e in row["error_over_noise"] for s in stokes)
+        return max((x["residual"] for x in r["rows"] if all(
+            err(y) < args.target for y in r["rows"] if y["residual"] <= x["residual"])),
+            default=None)
+
+    choices = {}
+    for label, stokes in (("I, Q, U", (0, 1, 2)), ("Q, U", (1, 2))):
+        ok = [largest_ok(r, stokes) for r in results]
+        choices[label] = min((t for t in ok if t is not None), default=None)
+        print(f"\nlargest residual with error < {args.target:.0%} of the noise RMS in "
+              f"{label}: " + ", ".join(f"nrec {r['nrec']}: {t:g}"
+                                      for r, t in zip(results, ok) if t)
+              + (f" -> {choices[label]:g}" if choices[label] else ""))
     summary = {"config": {"nside": args.nside, "ndet": args.ndet,
                           "npointings": args.npointings},
-               "target": args.target, "tolerance": choice, "results": results}
+               "target": args.target, "tolerance": choices["I, Q, U"],
+               "tolerance_QU": choices["Q, U"], "results": results}
     save_text(out / "pcg_tolerance.json", json.dumps(summary, indent=1))
     _figure(out / "pcg_tolerance.png", results, args.target)
     print(f"wrote {out / 'pcg_tolerance.json'}, {out / 'pcg_tolerance.png'}")
