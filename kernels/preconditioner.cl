@@ -1,3 +1,42 @@
+/* Step 1 of both kernels of this file (they need projection.cl
+ * before them): the hits of all sub-frequencies and peaks of item
+ * (d, tc), vectorised over samples, into the work-item's hit buffers; nh counts them. */
+#define QCL_COLLECT_HITS(nh)                                                               \
+        for (int j = 0; j < nfreq; ++j) {                                                  \
+            const real w = weight[d * nfreq + j];                                          \
+            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];                \
+            const int m = freq_map[j];                                                     \
+            const int pstop = pk_start[d * nfreq + j + 1];                                 \
+            for (int p = pk_start[d * nfreq + j]; p < pstop; ++p, ++nh) {                  \
+                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,  \
+                                                  lam, inv2s2, w);                         \
+                const real ws = pk.val * g;                                                \
+                hw[nh] = ws;                                                               \
+                hm[nh] = m;                                                                \
+                for (int b = 0; b < nb; ++b) {                                             \
+                    const int t0 = tc + b * VW;                                            \
+                    QCL_LOAD_ROTATION(t0)                                                  \
+                    QCL_PEAK_SAMPLES(pk)                                                   \
+                    const size_t o = (size_t)nh * QCL_NB + b;                              \
+                    vstorev(pix, 0, hpix + o * VW);                                        \
+                    vstorev(ws * cc, 0, hs + 2 * o * VW);                                  \
+                    vstorev(ws * ss, 0, hs + (2 * o + 1) * VW);                            \
+                }                                                                          \
+            }                                                                              \
+        }
+
+/* Step 2a: add every hit of sample (b, lane) inside [pix0, pix0 + npix_acc) into the
+ * scratch map of its (map, pixel), so that hits sharing a pixel are merged. */
+#define QCL_MERGE_HITS                                                                   \
+    for (int a = 0; a < nh; ++a) {                                                        \
+        const size_t o = (size_t)a * QCL_NB + b;                                          \
+        const unsigned int k = (unsigned int)(hpix[o * VW + lane] - pix0);                \
+        if (k >= (unsigned int)npix_acc) continue;                                        \
+        __global acc_t *sp = scr + ((size_t)hm[a] * npix_acc + k) * 4;                    \
+        vstore4(vload4(0, sp) + (acc4_t)(hw[a], hs[2 * o * VW + lane],                    \
+                                         hs[(2 * o + 1) * VW + lane], 0), 0, sp);         \
+    }
+
 /* Block-Jacobi preconditioner of the map-making PCG: the exact diagonal 3×3 blocks of
  * Hᵀ N⁻¹ H for white noise N⁻¹ = diag(1/σ_d²) (needs projection.cl before it).
  *
@@ -39,6 +78,7 @@
  *   hit_map   (Q, maxhits) int                   map index of the hit
  * maxhits >= max_d Σ_j (number of kept peaks of d at ν_j). Launch with global size Q and
  * local size 1. */
+
 __kernel void project_block_diagonal(QCL_PEAK_ARGS,
                                      __global const real *restrict inv_sigma,
                                      const int nsamp,
@@ -74,40 +114,12 @@ __kernel void project_block_diagonal(QCL_PEAK_ARGS,
 
         /* 1. the hits of all sub-frequencies and peaks, vectorised over samples */
         int nh = 0;
-        for (int j = 0; j < nfreq; ++j) {
-            const real w = weight[d * nfreq + j];
-            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
-            const int m = freq_map[j];
-            const int pstop = pk_start[d * nfreq + j + 1];
-            for (int p = pk_start[d * nfreq + j]; p < pstop; ++p, ++nh) {
-                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                                  lam, inv2s2, w);
-                const real ws = pk.val * g;
-                hw[nh] = ws;
-                hm[nh] = m;
-                for (int b = 0; b < nb; ++b) {
-                    const int t0 = tc + b * VW;
-                    QCL_LOAD_ROTATION(t0)
-                    QCL_PEAK_SAMPLES(pk)
-                    const size_t o = (size_t)nh * QCL_NB + b;
-                    vstorev(pix, 0, hpix + o * VW);
-                    vstorev(ws * cc, 0, hs + 2 * o * VW);
-                    vstorev(ws * ss, 0, hs + (2 * o + 1) * VW);
-                }
-            }
-        }
+        QCL_COLLECT_HITS(nh)
 
         /* 2. per valid sample: merge the hits by pixel, then accumulate S Sᵀ */
         for (int l = 0; l < nvalid; ++l) {
             const int b = l / VW, lane = l - b * VW;
-            for (int a = 0; a < nh; ++a) {
-                const size_t o = (size_t)a * QCL_NB + b;
-                const unsigned int k = (unsigned int)(hpix[o * VW + lane] - pix0);
-                if (k >= (unsigned int)npix_acc) continue;   /* cannot happen: guard */
-                __global acc_t *sp = scr + ((size_t)hm[a] * npix_acc + k) * 4;
-                vstore4(vload4(0, sp) + (acc4_t)(hw[a], hs[2 * o * VW + lane],
-                                                 hs[(2 * o + 1) * VW + lane], 0), 0, sp);
-            }
+            QCL_MERGE_HITS
             for (int a = 0; a < nh; ++a) {
                 const size_t o = (size_t)a * QCL_NB + b;
                 const unsigned int k = (unsigned int)(hpix[o * VW + lane] - pix0);
@@ -186,41 +198,13 @@ __kernel void project_coupled_blocks(QCL_PEAK_ARGS,
 
         /* 1. the hits of all sub-frequencies and peaks, vectorised over samples */
         int nh = 0;
-        for (int j = 0; j < nfreq; ++j) {
-            const real w = weight[d * nfreq + j];
-            const real lam = freq_par[2 * j], inv2s2 = freq_par[2 * j + 1];
-            const int m = freq_map[j];
-            const int pstop = pk_start[d * nfreq + j + 1];
-            for (int p = pk_start[d * nfreq + j]; p < pstop; ++p, ++nh) {
-                const qcl_peak pk = qcl_make_peak(pk_code[p], kmax, cos_a, sin_a, nx, ny,
-                                                  lam, inv2s2, w);
-                const real ws = pk.val * g;
-                hw[nh] = ws;
-                hm[nh] = m;
-                for (int b = 0; b < nb; ++b) {
-                    const int t0 = tc + b * VW;
-                    QCL_LOAD_ROTATION(t0)
-                    QCL_PEAK_SAMPLES(pk)
-                    const size_t o = (size_t)nh * QCL_NB + b;
-                    vstorev(pix, 0, hpix + o * VW);
-                    vstorev(ws * cc, 0, hs + 2 * o * VW);
-                    vstorev(ws * ss, 0, hs + (2 * o + 1) * VW);
-                }
-            }
-        }
+        QCL_COLLECT_HITS(nh)
 
         /* 2. per valid sample: merge the hits by (map, pixel), then accumulate the
          *    coupled outer product once per distinct pixel */
         for (int l = 0; l < nvalid; ++l) {
             const int b = l / VW, lane = l - b * VW;
-            for (int a = 0; a < nh; ++a) {
-                const size_t o = (size_t)a * QCL_NB + b;
-                const unsigned int k = (unsigned int)(hpix[o * VW + lane] - pix0);
-                if (k >= (unsigned int)npix_acc) continue;   /* outside this range */
-                __global acc_t *sp = scr + ((size_t)hm[a] * npix_acc + k) * 4;
-                vstore4(vload4(0, sp) + (acc4_t)(hw[a], hs[2 * o * VW + lane],
-                                                 hs[(2 * o + 1) * VW + lane], 0), 0, sp);
-            }
+            QCL_MERGE_HITS
             for (int a = 0; a < nh; ++a) {
                 const size_t o = (size_t)a * QCL_NB + b;
                 const unsigned int k = (unsigned int)(hpix[o * VW + lane] - pix0);

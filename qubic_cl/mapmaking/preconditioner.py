@@ -366,7 +366,32 @@ def _invert_full(full, rcond, chunk: int = 8192):
     return out.reshape(shape), rank.reshape(shape[:-2])
 
 
-class BlockPreconditioner(Operator):
+def _input(x, shape):
+    """(x as float64 of ``shape``, whether x was given flat); ValueError on a bad size."""
+    a = np.asarray(x, np.float64)
+    if a.ndim == 1:
+        if a.size != np.prod(shape):
+            raise ValueError(f"x: expected {int(np.prod(shape))} values, got {a.size}")
+        return a.reshape(shape), True
+    if a.shape != tuple(shape):
+        raise ValueError(f"x: expected shape {tuple(shape)}, got {a.shape}")
+    return a, False
+
+
+class _Symmetric(Operator):
+    """A symmetric preconditioner: M x is ``apply(x)`` and ``M.T`` is M."""
+
+    def _apply(self, x):
+        return self.apply(x)
+
+    _apply_transpose = _apply
+
+    @property
+    def T(self):
+        return self
+
+
+class BlockPreconditioner(_Symmetric):
     """Block-Jacobi preconditioner M = (blockdiag A)⁻¹ on a pixel subset.
 
     Parameters
@@ -423,32 +448,16 @@ class BlockPreconditioner(Operator):
 
     def apply(self, x) -> np.ndarray:
         """M x for x of ``shapein`` (or flat), float64."""
-        a = np.asarray(x, np.float64)
-        flat = a.ndim == 1
-        if flat:
-            if a.size != np.prod(self.shapein):
-                raise ValueError(f"x: expected {int(np.prod(self.shapein))} values, "
-                                 f"got {a.size}")
-            a = a.reshape(self.shapein)
-        elif a.shape != self.shapein:
-            raise ValueError(f"x: expected shape {self.shapein}, got {a.shape}")
+        a, flat = _input(x, self.shapein)
         if self.stokes_axis == -1:
             y = np.einsum("mpij,mpj->mpi", self.inverse, a)
         else:
             y = np.einsum("mpij,mjp->mip", self.inverse, a)
         return y.ravel() if flat else y
 
-    def _apply(self, x):
-        return self.apply(x)
-
-    _apply_transpose = _apply
-
-    @property
-    def T(self):
-        return self
 
 
-class CoupledBlockPreconditioner(Operator):
+class CoupledBlockPreconditioner(_Symmetric):
     """Sub-band-coupled block-Jacobi preconditioner M = (blockdiag A)⁻¹ of one band, with
     the full (3 nmap)² block of each pixel (all maps of the band at that pixel).
 
@@ -548,15 +557,7 @@ class CoupledBlockPreconditioner(Operator):
 
     def apply(self, x) -> np.ndarray:
         """M x for x of ``shapein`` (or flat), float64."""
-        a = np.asarray(x, np.float64)
-        flat = a.ndim == 1
-        if flat:
-            if a.size != np.prod(self.shapein):
-                raise ValueError(f"x: expected {int(np.prod(self.shapein))} values, "
-                                 f"got {a.size}")
-            a = a.reshape(self.shapein)
-        elif a.shape != self.shapein:
-            raise ValueError(f"x: expected shape {self.shapein}, got {a.shape}")
+        a, flat = _input(x, self.shapein)
         if self.stokes_axis == -1:
             a = a.transpose(0, 2, 1)
         v = a.reshape(3 * self.nmap, self.n)                 # row 3m + i
@@ -581,14 +582,6 @@ class CoupledBlockPreconditioner(Operator):
             y = np.ascontiguousarray(y.transpose(0, 2, 1))
         return y.ravel() if flat else y
 
-    def _apply(self, x):
-        return self.apply(x)
-
-    _apply_transpose = _apply
-
-    @property
-    def T(self):
-        return self
 
 
 class BandsPreconditioner(Operator):
@@ -639,15 +632,7 @@ class BandsPreconditioner(Operator):
 
     def apply(self, x) -> np.ndarray:
         """M x for x of ``shapein`` (or flat), float64."""
-        a = np.asarray(x, np.float64)
-        flat = a.ndim == 1
-        if flat:
-            if a.size != np.prod(self.shapein):
-                raise ValueError(f"x: expected {int(np.prod(self.shapein))} values, "
-                                 f"got {a.size}")
-            a = a.reshape(self.shapein)
-        elif a.shape != self.shapein:
-            raise ValueError(f"x: expected shape {self.shapein}, got {a.shape}")
+        a, flat = _input(x, self.shapein)
         y = np.empty_like(a)
         for sl, P in self.parts:
             y[sl] = P.apply(a[sl])
