@@ -20,11 +20,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import os
 import sys
 import time
 from pathlib import Path
+
+from . import parallel
 
 __all__ = ["main"]
 
@@ -71,7 +74,10 @@ def _config(args):
             raise _UserError("give one of: a config file, --small, --paper")
         from .analysis.cases import paper_config, small_config
         base = (small_config() if small else paper_config()).to_dict()
-    return SimulationConfig.load(args.config, args.set or (), base=base,
+    sets = list(args.set or ())
+    if getattr(args, "group_size", None) is not None:
+        sets.append(f"mapmaking.group_size={args.group_size}")
+    return SimulationConfig.load(args.config, sets, base=base,
                                  output=getattr(args, "out", None))
 
 
@@ -223,8 +229,8 @@ def _reconstruct_steps(args):
     from .simulation import load_simulation
     cfg = _config(args)
     source = Path(args.input or cfg.output)
-    busy = folders.holder(source)
-    if busy is not None and busy.get("pid") != os.getpid():
+    busy = folders.holder(source, others_only=True)
+    if busy is not None:
         raise folders.FolderBusyError(f"{source} is being written by another run "
                                       f"({busy.get('command', '?')}, pid {busy.get('pid')})")
     data = load_simulation(source, bands=cfg.bands.bands)
@@ -385,6 +391,11 @@ def _common(p, out_help: str, small: bool = False):
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=_HELP["set"])
     p.add_argument("--out", help=out_help)
     p.add_argument("--quiet", action="store_true", help=_HELP["quiet"])
+    if small:                                   # the Monte-Carlo commands
+        p.add_argument("--group-size", type=int, metavar="G",
+                       help="under mpirun: MPI ranks per realisation group, each group "
+                            "solving its own realisations (mapmaking.group_size; default "
+                            "all the ranks in one group)")
 
 
 def main(argv=None) -> int:
@@ -437,6 +448,27 @@ def main(argv=None) -> int:
                     help="maps per band to study (default 2 3 4 5)")
     nz.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
     args = ap.parse_args(argv)
+    comm = parallel.world()
+    if comm.size == 1:
+        return _dispatch(args)
+    # under mpirun: logs and progress bars once, by rank 0
+    quiet = contextlib.nullcontext()
+    if not comm.is_root:
+        quiet = contextlib.redirect_stdout(open(os.devnull, "w"))  # noqa: SIM115
+        if hasattr(args, "quiet"):
+            args.quiet = True
+    try:
+        with quiet:
+            return _dispatch(args)
+    except Exception:
+        # not a user error (those return 2): the other ranks would wait for this one
+        import traceback
+        traceback.print_exc()
+        comm.comm.Abort(1)
+        raise
+
+
+def _dispatch(args) -> int:
     return {"noise": _noise, "devices": _devices, "init": _init, "simulate": _simulate,
             "reconstruct": _reconstruct, "run": _run, "spectra": _spectra,
             "fit": _forecast, "forecast": _forecast}[args.command](args)

@@ -222,6 +222,8 @@ class MapMakingConfig:
     deflation: int = 0            # Ritz vectors of a Monte-Carlo's first solve deflating
                                   # the later ones (0: off; README: ~10 % fewer iterations
                                   # measured, less than its cost); single solves never
+    group_size: int = 0           # MPI ranks per Monte-Carlo realisation group (0: all the
+                                  # ranks in one group; qubic_cl/parallel.py)
 
     def validate(self, p="mapmaking"):
         _require(isinstance(self.nsub_out, int) and 0 <= self.nsub_out <= 64, f"{p}.nsub_out",
@@ -247,6 +249,9 @@ class MapMakingConfig:
         _require(isinstance(self.deflation, int) and 0 <= self.deflation <= 256,
                  f"{p}.deflation", "must be an integer in [0, 256] (0: no deflation)",
                  self.deflation)
+        _require(isinstance(self.group_size, int) and self.group_size >= 0,
+                 f"{p}.group_size", "must be an integer >= 0 (0: all the MPI ranks in one "
+                 "group)", self.group_size)
         _require(self.batch_solver in BATCH_SOLVERS, f"{p}.batch_solver",
                  f"must be one of {BATCH_SOLVERS}", self.batch_solver)
         _require(not (self.deflation and self.batch_solver == "block"), f"{p}.deflation",

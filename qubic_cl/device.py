@@ -90,18 +90,24 @@ def list_devices():
 
 
 def _choose_device():
+    """QUBIC_CL_DEVICE's first match, else the first GPU, else PoCL's CPU device. Under
+    MPI the ranks of a node take the matching devices / GPUs in turn (local rank modulo
+    their number), so a node with several GPUs gives one to each rank."""
+    from .parallel import launched_by_mpi, local_rank
     cl = _cl()
     devices = list_devices()
+    turn = local_rank() if launched_by_mpi() else 0
     want = os.environ.get("QUBIC_CL_DEVICE")
     if want:
-        for _, _, p, d in devices:
-            if want.lower() in d.name.lower() or want.lower() in p.name.lower():
-                return d
+        match = [d for _, _, p, d in devices
+                 if want.lower() in d.name.lower() or want.lower() in p.name.lower()]
+        if match:
+            return match[turn % len(match)]
         names = ", ".join(f"{p.name}: {d.name}" for _, _, p, d in devices)
         raise NoOpenCLError(f"QUBIC_CL_DEVICE={want!r} matches no device (have: {names})")
     gpus = [d for _, _, _, d in devices if d.type & cl.device_type.GPU]
     if gpus:
-        return gpus[0]
+        return gpus[turn % len(gpus)]
     cpus = [(p, d) for _, _, p, d in devices if d.type & cl.device_type.CPU]
     pocl = [d for p, d in cpus if "portable" in p.name.lower() or "pocl" in p.name.lower()]
     if pocl:
@@ -224,6 +230,8 @@ def get_device() -> Device:
     """The process-wide Device (created on first use)."""
     global _DEVICE
     if _DEVICE is None:
+        from .parallel import world
+        world()                  # under MPI: PoCL's one thread per rank, before OpenCL opens
         cl = _cl()
         if os.environ.get("PYOPENCL_CTX"):
             ctx = cl.create_some_context(interactive=False)

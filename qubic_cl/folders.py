@@ -19,6 +19,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import parallel
+
 __all__ = ["LOCK_NAME", "FolderBusyError", "output_folder", "claim", "holder", "replace",
            "debris"]
 
@@ -58,9 +60,26 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def holder(folder) -> dict | None:
+def holder(folder, others_only: bool = False) -> dict | None:
     """The record of the live run holding ``folder`` ({pid, host, since, command}), or
-    None when the folder is free (no lock, or one left by a process that is gone)."""
+    None when the folder is free (no lock, or one left by a process that is gone);
+    ``others_only``: None also when this job holds it. Under MPI the root of the current
+    communicator looks, for all its ranks."""
+    comm = parallel.current()
+    if comm.size > 1:
+        return comm.bcast(_holder(folder, others_only) if comm.is_root else None)
+    return _holder(folder, others_only)
+
+
+def _holder(folder, others_only) -> dict | None:
+    rec = _record(folder)
+    if others_only and rec is not None and rec.get("pid") == os.getpid() \
+            and rec.get("host") == socket.gethostname():
+        return None
+    return rec
+
+
+def _record(folder) -> dict | None:
     lock = Path(folder) / LOCK_NAME
     try:
         rec = json.loads(lock.read_text())
@@ -79,7 +98,36 @@ def claim(folder, command: str = "qubic-cl", log=print):
     """Hold ``folder``'s lock while the block runs (the folder is created if needed).
 
     FolderBusyError if a live run holds it. A lock of this very process is shared (a
-    ``run`` reconstructing into its own simulation folder)."""
+    ``run`` reconstructing into its own simulation folder). Under MPI the root of the
+    current communicator holds the lock for all its ranks, which all raise its error,
+    and the block ends with a barrier (the files the root wrote exist for every rank)."""
+    comm = parallel.current()
+    if comm.size == 1:
+        with _claim(folder, command, log) as f:
+            yield f
+        return
+    cm, err = _claim(folder, command, log), None
+    if comm.is_root:
+        try:
+            cm.__enter__()
+        except OSError as exc:
+            err = exc
+    err = comm.bcast(err)
+    if err is not None:
+        raise err
+    try:
+        yield Path(folder)
+    except BaseException:
+        if comm.is_root:
+            cm.__exit__(None, None, None)
+        raise
+    comm.barrier()                     # what the root wrote is there before anyone reads
+    if comm.is_root:
+        cm.__exit__(None, None, None)
+
+
+@contextmanager
+def _claim(folder, command, log):
     folder = output_folder(folder)
     lock = folder / LOCK_NAME
     record = {"pid": os.getpid(), "host": socket.gethostname(),
@@ -88,7 +136,7 @@ def claim(folder, command: str = "qubic-cl", log=print):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            rec = holder(folder)
+            rec = _record(folder)
             if rec is None:
                 log(f"note: removing the lock {lock} left by an interrupted run")
                 lock.unlink(missing_ok=True)
@@ -122,6 +170,14 @@ def replace(folder, files=(), folders=()) -> list:
     """Remove, inside ``folder``, the listed ``files`` (names or glob patterns) and
     ``folders``, and every ``.*.part`` debris; returns what was removed. Nothing else in
     the folder is touched."""
+    comm = parallel.current()
+    if comm.size > 1:                     # the root removes, for every rank
+        removed = _replace(folder, files, folders) if comm.is_root else None
+        return comm.bcast(removed)
+    return _replace(folder, files, folders)
+
+
+def _replace(folder, files, folders) -> list:
     folder = Path(folder)
     removed = []
     for pattern in files:

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .parallel import writes_here
+
 __all__ = ["InputFileError", "TOD_FORMAT", "TOD_FORMAT_VERSION", "atomic_write", "load_npz",
            "load_tod", "map_columns", "read_iqu_maps", "read_json", "read_map", "save_map",
            "save_npz", "save_text", "save_tod"]
@@ -57,8 +59,14 @@ def atomic_write(path, write) -> Path:
     infers it from the suffix. Then renames ``tmp`` to ``path`` (``os.replace``, which
     replaces an existing file). If ``write`` raises, the temporary file is removed and
     the exception propagates. Returns ``path`` as a :class:`~pathlib.Path`.
+
+    Under MPI only the root of the current communicator writes
+    (:func:`qubic_cl.parallel.writes_here`); on the other ranks this returns ``path``
+    without writing.
     """
     path = Path(path)
+    if not writes_here():
+        return path
     path.parent.mkdir(parents=True, exist_ok=True)
     # a unique name, created by the writer itself (so with the user's umask permissions)
     tmp = str(path.parent / f".{path.name}.{uuid.uuid4().hex}.part")

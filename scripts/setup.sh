@@ -25,7 +25,7 @@ SUDO=""
 [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 
 CURRENT="system packages (apt)"
-PKGS="pocl-opencl-icd ocl-icd-libopencl1 clinfo libgsl-dev libfftw3-dev libcfitsio-dev libchealpix-dev"
+PKGS="pocl-opencl-icd ocl-icd-libopencl1 clinfo libgsl-dev libfftw3-dev libcfitsio-dev libchealpix-dev openmpi-bin libopenmpi-dev"
 MISSING=""
 for p in $PKGS; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || MISSING="$MISSING $p"
@@ -50,12 +50,12 @@ fi
 PIP="$VENV/bin/python -m pip"
 
 CURRENT="qubic_cl and its Python dependencies (pip)"
-if "$VENV/bin/python" -c "import qubic_cl, pyopencl, healpy, scipy, emcee, pytest, astropy, h5py, tqdm, matplotlib, ruff" 2>/dev/null \
+if "$VENV/bin/python" -c "import qubic_cl, pyopencl, healpy, scipy, emcee, pytest, astropy, h5py, tqdm, matplotlib, ruff, mpi4py" 2>/dev/null \
    && [ "$VENV/.qubic_cl_pyproject" -nt pyproject.toml ] 2>/dev/null; then
     step "qubic_cl installed (editable)"
 else
-    step "installing qubic_cl (editable) with test dependencies"
-    run $PIP install -q -e ".[test]"
+    step "installing qubic_cl (editable) with test and MPI dependencies"
+    run $PIP install -q -e ".[test,mpi]"
     touch "$VENV/.qubic_cl_pyproject"
 fi
 
@@ -79,6 +79,7 @@ else
 fi
 
 CURRENT="final check"
-"$VENV/bin/python" -c "import qubic_cl, pyopencl, healpy, pymaster, emcee; print('[setup] OK: qubic_cl', qubic_cl.__version__)"
+"$VENV/bin/python" -c "import qubic_cl, pyopencl, healpy, pymaster, emcee, mpi4py; print('[setup] OK: qubic_cl', qubic_cl.__version__, '; mpi4py', mpi4py.__version__)"
+step "MPI: $(mpirun --version 2>/dev/null | head -n1)"
 rm -f "$LOG"
 step "activate with: source $VENV/bin/activate"

@@ -6,6 +6,13 @@ realisations are independent and reproducible whatever order or subset is comput
 Each finished realisation is written atomically to ``<out>/noise_<k>.npz``; a killed
 run continues where it stopped and never recomputes a finished realisation.
 
+Under MPI the ranks form groups of ``mapmaking.group_size`` (0: one group of all the
+ranks), as TOAST's process groups: the batches of missing realisations go round-robin
+to the groups, each group solves its own with the detectors split over its ranks, and
+its root writes their files. A job restarted with another number of ranks continues
+from the files (an interrupted batch resumes from its PCG checkpoint when the batches
+come out the same).
+
 Solver (``mapmaking``): ``batch`` realisations are solved together (one batched operator
 pass per PCG iteration), and with ``deflation = k > 0`` every realisation but 0 is
 solved by the PCG deflated by the k Ritz vectors of realisation 0's solve
@@ -55,26 +62,53 @@ def noise_config(cfg, k: int):
     return c.validate()
 
 
-def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=print) -> list:
-    """Compute the missing realisations 0..nreal-1 into ``out``; returns all their paths."""
+def realization_groups(comm, group_size: int):
+    """(number of groups, this rank's group index, its group communicator) of ``comm``
+    split into groups of ``group_size`` consecutive ranks (0: one group)."""
+    g = group_size or comm.size
+    if comm.size % g:
+        raise ValueError(f"mapmaking.group_size: {g} does not divide the {comm.size} MPI "
+                         f"ranks (use a divisor of {comm.size}, or 0 for one group)")
+    ngroups = comm.size // g
+    if ngroups == 1:
+        return 1, 0, comm
+    return ngroups, comm.rank // g, comm.split(comm.rank // g, comm.rank)
+
+
+def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=print,
+                           comm=None) -> list:
+    """Compute the missing realisations 0..nreal-1 into ``out``; returns all their paths.
+    comm : communicator of the ranks sharing the work (:mod:`qubic_cl.parallel`;
+    default the current one), split into groups of ``mapmaking.group_size``; every rank
+    returns once every file is written."""
     from tqdm import tqdm
 
+    from .. import parallel
     from ..end_to_end import simulate_and_reconstruct, simulate_and_reconstruct_batch
     from ..mapmaking.pipeline import batch_size
     from ..scanning import nsamp_from_config
     if not isinstance(nreal, int) or nreal < 1:
         raise ValueError(f"nreal: must be an integer >= 1 (got {nreal!r})")
+    comm = parallel.current() if comm is None else comm
+    ngroups, g, group = realization_groups(comm, cfg.mapmaking.group_size)
+    log = log if comm.is_root else _silent
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"noise_{k:04d}.npz" for k in range(nreal)]
-    todo = [k for k, p in enumerate(paths) if not p.is_file()]
+    # the root's view of the folder and of the memory, so that every rank has the same plan
+    todo = comm.bcast([k for k, p in enumerate(paths) if not p.is_file()])
     if len(todo) < nreal:
         log(f"  {nreal - len(todo)} of {nreal} noise realisations already done in {out}")
-    kb = batch_size(cfg, nsamp_from_config(cfg)) if todo else 1
+    kb = comm.bcast(batch_size(cfg, nsamp_from_config(cfg)) if todo else 1)
+    if todo and ngroups > 1:
+        log(f"  {ngroups} groups of {comm.size // ngroups} MPI ranks share the realisations")
     if todo and kb > 1:
         log(f"  {kb} realisations solved together (mapmaking.batch = {cfg.mapmaking.batch})")
     nvec = cfg.mapmaking.deflation
     recycle = None
+    if todo and nvec and ngroups > 1:
+        raise ValueError("mapmaking.deflation: the deflated Monte-Carlo needs one "
+                         "realisation group (mapmaking.group_size = 0)")
     if todo and nvec:
         # The deflation space is always that of realisation 0's solve, so that every
         # realisation's maps are the same whatever the batch size and the order of runs
@@ -85,34 +119,46 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         if not recycle.path.is_file():
             log(f"  deflation: {nvec} Ritz vectors from the solve of realisation 0")
             c0 = noise_config(cfg, 0)
-            rec0 = simulate_and_reconstruct(c0, recycle=recycle)[1]
-            if 0 in todo:
-                _save_realization(paths[0], c0, rec0)
-                todo.remove(0)
-    bar = tqdm(total=len(todo), desc="noise realisations", unit="real", disable=not progress)
+            with parallel.using(comm):
+                rec0 = simulate_and_reconstruct(c0, recycle=recycle, comm=comm)[1]
+                if 0 in todo:
+                    _save_realization(paths[0], c0, rec0)
+            todo = [k for k in todo if k != 0]
+            comm.barrier()
+    bar = tqdm(total=len(todo), desc="noise realisations", unit="real",
+               disable=not (progress and comm.is_root))
     t_all = time.perf_counter()
-    for first in range(0, len(todo), kb):
-        chunk = todo[first:first + kb]
+    chunks = [todo[i:i + kb] for i in range(0, len(todo), kb)]
+    for chunk in chunks[g::ngroups]:               # this group's batches
         cfgs = [noise_config(cfg, k) for k in chunk]
         t = time.perf_counter()
-        if len(chunk) == 1:
-            recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle)[1]]   # silent
-        else:
-            ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
-            recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt, recycle=recycle)
-            ckpt.unlink(missing_ok=True)
-        for k, c, rec in zip(chunk, cfgs, recs):
-            _save_realization(paths[k], c, rec)
+        with parallel.using(group):                # its root writes its files
+            if len(chunk) == 1:
+                recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle, comm=group)[1]]
+            else:
+                ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
+                recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt, recycle=recycle,
+                                                      comm=group)
+                if group.is_root:
+                    ckpt.unlink(missing_ok=True)
+            for k, c, rec in zip(chunk, cfgs, recs):
+                _save_realization(paths[k], c, rec)
         bar.update(len(chunk))
         dt = time.perf_counter() - t
-        log(f"  realisations {chunk[0]}-{chunk[-1]}: {dt:.0f} s ({dt / len(chunk):.1f} s "
-            f"each; PCG {recs[0].timings.get('pcg', 0.0):.0f} s, "
+        log(f"  realisations {chunk[0]}-{chunk[-1]}"
+            f"{f' (group 0 of {ngroups})' if ngroups > 1 else ''}: {dt:.0f} s "
+            f"({dt / len(chunk):.1f} s each; PCG {recs[0].timings.get('pcg', 0.0):.0f} s, "
             f"{max(r.niter for r in recs)} iterations)")
     bar.close()
+    comm.barrier()                                 # every file is written before any read
     if todo:
         dt = time.perf_counter() - t_all
         log(f"  {len(todo)} noise realisations in {dt:.0f} s ({dt / len(todo):.1f} s each)")
     return paths
+
+
+def _silent(*args, **kwargs):
+    pass
 
 
 def _save_realization(path, c, rec):
@@ -162,7 +208,7 @@ def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:
 
 #: solver settings that change the cost of a realisation, not its maps (beyond the PCG
 #: tolerance): a folder may be continued with other values
-SOLVER_KEYS = ("batch", "batch_solver", "checkpoint_every", "deflation")
+SOLVER_KEYS = ("batch", "batch_solver", "checkpoint_every", "deflation", "group_size")
 
 
 def _fingerprint(cfg) -> dict:

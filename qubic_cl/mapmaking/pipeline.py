@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import parallel
 from ..instrument import beams
 from ..instrument.bands import SubBands
 from ..instrument.instrument import QubicInstrument
@@ -47,6 +48,7 @@ from ..operators.convolution import (
     reconstructed_fwhm,
 )
 from ..operators.invn import InvN
+from ..parallel import local_rows
 from ..sky import bandpass_correction_maps
 from ..sky.maps import SMOOTHING_ITER
 from ..sky.model import foreground_sky
@@ -105,19 +107,23 @@ class Reconstruction:
         return np.sqrt(np.mean(self.residuals[..., self.seenpix] ** 2, axis=-1))
 
 
-def _check_inputs(cfg, pointing, tods):
+def _check_inputs(cfg, pointing, tods, rows=None):
+    """``rows`` {band: slice}: this rank's detectors under MPI, whose TOD and σ may be
+    given alone instead of those of all the detectors."""
+    ndet = cfg.instrument.ndet
     for band, (tod, sigma) in tods.items():
         if band not in cfg.bands.bands:
             raise ValueError(f"tod: band {band} is not in bands.bands = {cfg.bands.bands}")
         tod = np.asarray(tod)
-        if tod.shape != (cfg.instrument.ndet, pointing.nsamp):
+        nloc = ndet if rows is None else rows[band].stop - rows[band].start
+        if tod.shape not in ((ndet, pointing.nsamp), (nloc, pointing.nsamp)):
             raise ValueError(f"tod {band}: shape {tod.shape} does not match "
                              f"(instrument.ndet, pointing samples) = "
-                             f"({cfg.instrument.ndet}, {pointing.nsamp})")
+                             f"({ndet}, {pointing.nsamp})")
         if not np.all(np.isfinite(tod)):
             raise ValueError(f"tod {band}: contains NaN or inf")
-        if np.asarray(sigma).shape != (cfg.instrument.ndet,) or not np.all(np.asarray(sigma) > 0):
-            raise ValueError(f"sigma {band}: must be ({cfg.instrument.ndet},) and > 0")
+        if np.asarray(sigma).shape != (len(tod),) or not np.all(np.asarray(sigma) > 0):
+            raise ValueError(f"sigma {band}: must be ({ndet},) and > 0")
     missing = set(cfg.bands.bands) - set(tods)
     if missing:
         raise ValueError(f"tod: no data for band(s) {sorted(missing)}")
@@ -153,13 +159,16 @@ class System:
     timings: dict
     #: {band: the TOD subtracted by the bandpass correction (ndet, nsamp) [W], or None}
     corrections: dict = field(default_factory=dict)
-    #: per block of ``problem``: its SubBands and its σ (ndet,) [W]
+    #: per block of ``problem``: its SubBands and its σ (ndet,) [W] (this rank's detectors)
     subbands: list = field(default_factory=list)
     sigmas: list = field(default_factory=list)
+    #: {band: the range of packed detectors this rank holds} (all of them in one process)
+    rows: dict = field(default_factory=dict)
+    comm: object = None
 
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
-                progress: bool = True, log=print, recycle=None) -> Reconstruction:
+                progress: bool = True, log=print, recycle=None, comm=None) -> Reconstruction:
     """Reconstruct the ``bands.nrec`` sub-band maps of every band.
 
     cfg : validated SimulationConfig (instrument, bands, noise, sky model for the
@@ -169,21 +178,28 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     checkpoint : path of the PCG state file (resumed if present).
     recycle : optional :class:`~qubic_cl.mapmaking.deflation.Recycler`: the PCG is
         deflated by its space if built, else this solve is recorded to build it.
+    comm : communicator (:mod:`qubic_cl.parallel`; default the current one): its ranks
+        share the detectors (the TOD and σ given may be all of them or this rank's), each
+        gets the same maps; only its root writes the checkpoint.
     """
     from tqdm import tqdm
 
-    sys_ = build_system(cfg, pointing, tods, true_maps)
-    m = cfg.mapmaking
-    problem, pixels, timings = sys_.problem, sys_.problem.pixels, sys_.timings
-    t = time.perf_counter()
-    bar = tqdm(total=m.maxiter, desc="PCG", unit="it", disable=not progress, leave=False)
-    defl, krylov = _recycled(recycle, sys_.b.shape)
-    res = pcg(problem.A, sys_.b, sys_.M, tol=m.tol, maxiter=m.maxiter, checkpoint=checkpoint,
-              checkpoint_every=m.checkpoint_every, progress=bar, deflation=defl,
-              krylov=krylov)
-    bar.close()
-    timings["pcg"] = time.perf_counter() - t
-    _build_recycled(recycle, krylov, problem, timings, log)
+    comm = parallel.current() if comm is None else comm
+    log = log if comm.is_root else _silent
+    with parallel.using(comm):
+        sys_ = build_system(cfg, pointing, tods, true_maps, comm=comm)
+        m = cfg.mapmaking
+        problem, pixels, timings = sys_.problem, sys_.problem.pixels, sys_.timings
+        t = time.perf_counter()
+        bar = tqdm(total=m.maxiter, desc="PCG", unit="it",
+                   disable=not (progress and comm.is_root), leave=False)
+        defl, krylov = _recycled(recycle, sys_.b.shape)
+        res = pcg(problem.A, sys_.b, sys_.M, tol=m.tol, maxiter=m.maxiter,
+                  checkpoint=checkpoint, checkpoint_every=m.checkpoint_every, progress=bar,
+                  deflation=defl, krylov=krylov)
+        bar.close()
+        timings["pcg"] = time.perf_counter() - t
+        _build_recycled(recycle, krylov, problem, timings, log)
     log(f"  PCG: {res.niter} iterations, relative residual "
         f"{res.history[-1]['residual'] if res.history else 0:.2e}, "
         f"{'converged' if res.converged else 'NOT converged'} in {timings['pcg']:.1f} s")
@@ -226,7 +242,7 @@ def _build_recycled(recycle, krylov, problem, timings, log):
 
 
 def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint=None,
-                      progress: bool = True, log=print, recycle=None) -> list:
+                      progress: bool = True, log=print, recycle=None, comm=None) -> list:
     """Reconstruct k data sets that share one system matrix A, solved together.
 
     cfgs : k SimulationConfig that differ at most in their random seeds (noise.seed,
@@ -240,8 +256,21 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
     (:func:`~qubic_cl.mapmaking.pcg_batch.pcg_batch`: each map equals the
     :func:`reconstruct` one bit for bit in float64). The estimator ``fixed-outside`` is
     not batched. recycle : as :func:`reconstruct` (the first data set's solve is the one
-    recorded; 'independent' only).
+    recorded; 'independent' only). comm : as :func:`reconstruct`.
     """
+    comm = parallel.current() if comm is None else comm
+    with parallel.using(comm):
+        return _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint,
+                                  progress and comm.is_root, log if comm.is_root else _silent,
+                                  recycle, comm)
+
+
+def _silent(*args, **kwargs):
+    pass
+
+
+def _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint, progress, log,
+                       recycle, comm) -> list:
     from tqdm import tqdm
 
     from .pcg_batch import pcg_batch
@@ -265,9 +294,9 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
             if not np.array_equal(np.asarray(sigma), np.asarray(tods_list[0][band][1])):
                 raise ValueError(f"tods_list[{i}]: σ of band {band} differs from the first "
                                  "data set's (a batch shares N⁻¹)")
-    sys_ = build_system(cfgs[0], pointing, tods_list[0], true_maps_list[0])
+    sys_ = build_system(cfgs[0], pointing, tods_list[0], true_maps_list[0], comm=comm)
     for i in range(1, k):
-        _check_inputs(cfgs[i], pointing, tods_list[i])
+        _check_inputs(cfgs[i], pointing, tods_list[i], sys_.rows)
         _check_truth(cfgs[i], true_maps_list[i])
     m = cfgs[0].mapmaking
     problem, pixels, timings = sys_.problem, sys_.problem.pixels, dict(sys_.timings)
@@ -315,7 +344,8 @@ def batch_rhs(sys_: System, cfgs, tods_list, true_maps_list) -> tuple:
     for c, tods, true in zip(cfgs, tods_list, true_maps_list):
         per_band = []
         for band in c.bands.bands:
-            tod = np.asarray(tods[band][0], np.float64)
+            tod = local_rows(np.asarray(tods[band][0], np.float64), sys_.rows[band],
+                             c.instrument.ndet)
             if sys_.corrections.get(band) is not None:
                 tod = tod - sys_.corrections[band]
             per_band.append(tod)
@@ -327,11 +357,15 @@ def batch_rhs(sys_: System, cfgs, tods_list, true_maps_list) -> tuple:
     return problem.b_batch(data, ext if ext else None), truths
 
 
-def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> System:
+def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None,
+                 comm=None) -> System:
     """Everything :func:`reconstruct` needs before the PCG (same arguments); all input
-    checks happen here, before any kernel runs."""
+    checks happen here, before any kernel runs. Under MPI (``comm`` of several ranks)
+    this rank's blocks hold its range of detectors (:func:`parallel.detector_range`)."""
     cfg.validate()
-    _check_inputs(cfg, pointing, tods)
+    comm = parallel.current() if comm is None else comm
+    rows = {band: parallel.detector_range(cfg, band, comm) for band in cfg.bands.bands}
+    _check_inputs(cfg, pointing, tods, rows)
     _check_truth(cfg, true_maps)
     m = cfg.mapmaking
     if m.estimator in ("generic", "fixed-outside") and true_maps is None:
@@ -347,8 +381,11 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
     t = time.perf_counter()
     blocks, acqs, sbs, nus, fwhms, band_of_map = [], [], [], [], [], []
     corrections = {}
+    ndet = cfg.instrument.ndet
     for k, band in enumerate(cfg.bands.bands):
         inst = QubicInstrument.from_config(cfg, band)
+        if comm.size > 1:
+            inst = inst.subset(rows[band])
         sb = SubBands.from_config(cfg, band, reconstruction=True)
         conv = None
         fwhm_j = beams.peak_fwhm(sb.nu)
@@ -379,7 +416,8 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
             fwhms.append(np.zeros(sb.nrec))
             nus.append(sb.nu_rec)
         tod, sigma = tods[band]
-        tod = np.asarray(tod, np.float64)
+        tod = local_rows(np.asarray(tod, np.float64), rows[band], ndet)
+        sigma = local_rows(np.asarray(sigma, np.float64), rows[band], ndet)
         corrections[band] = None
         if m.bandpass_correction and (cfg.sky.dust or cfg.sky.synchrotron):
             fg = foreground_sky(cfg, sb)
@@ -391,7 +429,8 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
         n = cfg.noise
         invn = InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
                     nsamp_pad=acq.nsamp_pad, dtype=dtype)
-        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv))
+        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv,
+                                 comm if comm.size > 1 else None))
         acqs.append(acq)
         sbs.append(sb)
         band_of_map += [band] * nrec
@@ -403,13 +442,13 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
 
     # --- coverage, patch and unknowns ---------------------------------------------
     t = time.perf_counter()
-    coverage = acqs[0].coverage()
+    coverage = comm.sum(acqs[0].coverage())
     coverage = coverage / coverage.max()
     seenpix = coverage > m.coverage_cut
     reached = np.zeros_like(seenpix)
     for acq in acqs:
         cov_all = acq.T(np.ones(acq.shapeout)).reshape(acq.nmap, 3, -1)[:, 0].sum(axis=0)
-        reached |= cov_all > 0
+        reached |= comm.sum(cov_all) > 0
     if m.convolution == "operator" and m.estimator == "generic":
         # H C depends on the sky far outside the pixels the peaks reach: the healpy
         # kernels C_K are band-limited (ℓ ≤ 3 nside − 1) hence global, not local (a
@@ -436,12 +475,13 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None) -> Sy
 
     # --- preconditioner -----------------------------------------------------------
     t = time.perf_counter()
-    sigmas = [np.asarray(tods[band][1], np.float64) for band in cfg.bands.bands]
+    sigmas = [local_rows(np.asarray(tods[band][1], np.float64), rows[band], ndet)
+              for band in cfg.bands.bands]
     M = make_preconditioner(m.preconditioner, problem, sbs, sigmas)
     timings["preconditioner"] = time.perf_counter() - t
 
     return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings,
-                  corrections, sbs, sigmas)
+                  corrections, sbs, sigmas, rows, comm)
 
 
 def make_preconditioner(kind: str, problem: SpectralImagingProblem, subbands, sigmas):
@@ -462,7 +502,7 @@ def make_preconditioner(kind: str, problem: SpectralImagingProblem, subbands, si
     if kind == "block":
         blk = np.zeros((problem.nmaps, pixels.npix, 6))
         for block, sb, sigma in zip(problem.blocks, subbands, sigmas):
-            bd = block_diagonal(block.acq, sigma)
+            bd = block.reduce(block_diagonal(block.acq, sigma))
             if block.conv is not None:        # per sub-frequency → sum over each group
                 bd = np.array([bd[sb.group == i].sum(axis=0) for i in range(sb.nrec)])
             blk[block.map_slice] = bd
@@ -475,7 +515,7 @@ def make_preconditioner(kind: str, problem: SpectralImagingProblem, subbands, si
                          f"(got {kind!r})")
     parts = []
     for block, sb, sigma in zip(problem.blocks, subbands, sigmas):
-        c = coupled_block_diagonal(block.acq, sigma, pixels.pixels)
+        c = block.reduce(coupled_block_diagonal(block.acq, sigma, pixels.pixels))
         if block.conv is not None:            # one map per sub-frequency → groups
             c = sum_coupled_groups(c, sb.group, sb.nrec)
         sl = block.map_slice

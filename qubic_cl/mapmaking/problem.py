@@ -66,6 +66,10 @@ class QubicBlock:
     tod : (ndet, nsamp) data [W] (bandpass-corrected if asked).
     map_slice : slice of the nmaps reconstructed maps this band sees (its nrec maps).
     conv : optional ConvolvedMaps (nrec maps → nsub maps) and its exact transpose.
+    comm : communicator (:mod:`qubic_cl.parallel`) whose ranks hold the other detectors
+        of the focal plane: ``acq``, ``invn`` and ``tod`` are this rank's detectors, and
+        every map-domain result (Hᵀ N⁻¹ H m, the right-hand side) is summed over the ranks
+        (ordered float64 sum). None: all the detectors are here.
     """
 
     acq: object
@@ -73,6 +77,11 @@ class QubicBlock:
     tod: np.ndarray
     map_slice: slice
     conv: object = None
+    comm: object = None
+
+    def reduce(self, y):
+        """Σ over the ranks of ``comm`` of this rank's map-domain partial sum ``y``."""
+        return y if self.comm is None or self.comm.size == 1 else self.comm.sum(y)
 
     def __post_init__(self):
         self._tod_dev = self.acq.tod_to_device(self.tod)
@@ -97,7 +106,7 @@ class QubicBlock:
         """(nmaps, 3, npix) → Cᵀ Hᵀ N⁻¹ H C m."""
         acq = self.acq
         tod_dev = acq.forward_device(acq.maps_to_device(self._to_acq(m)), self._model_dev)
-        return self._transpose_invn(tod_dev, m.shape[0])
+        return self.reduce(self._transpose_invn(tod_dev, m.shape[0]))
 
     # --- k right-hand sides at once (the batched operator) ---------------------------
     def _to_acq_batch(self, M):
@@ -121,7 +130,7 @@ class QubicBlock:
         for all k)."""
         acq, k = self.acq, M.shape[0]
         tod_dev = acq.forward_device_batch(acq.maps_to_device_batch(self._to_acq_batch(M)), k)
-        return self._transpose_invn_batch(tod_dev, k, M.shape[1])
+        return self.reduce(self._transpose_invn_batch(tod_dev, k, M.shape[1]))
 
     # --- straight from / to the unknowns' pixels (no convolution) ----------------------
     # Same values as unpacking to full-sky float64 maps first (the host part of an
@@ -162,7 +171,7 @@ class QubicBlock:
         acq = self.acq
         tod_dev = acq.forward_device(self._packed_to_device(x, pixels), self._model_dev)
         ntod = self.invn.apply_device(tod_dev, out=self._ntod_dev)
-        return self._window_to_packed(acq.transpose_device(ntod).get(), pixels)
+        return self.reduce(self._window_to_packed(acq.transpose_device(ntod).get(), pixels))
 
     def hthn_packed_batch(self, X, pixels) -> np.ndarray:
         """:meth:`hthn_packed` of each of k stacked unknowns (k, nmaps, 3, n), one kernel
@@ -170,23 +179,24 @@ class QubicBlock:
         acq, k = self.acq, X.shape[0]
         tod_dev = acq.forward_device_batch(self._packed_to_device(X, pixels), k)
         ntod = self.invn.apply_device_batch(tod_dev, k)
-        return self._window_to_packed(acq.transpose_device_batch(ntod, k).get(), pixels)
+        return self.reduce(self._window_to_packed(acq.transpose_device_batch(ntod, k).get(),
+                                                  pixels))
 
     def rhs_batch(self, nmaps, tods) -> np.ndarray:
         """Cᵀ Hᵀ N⁻¹ dᵢ of k TOD sets ``tods`` (k, ndet, nsamp) [W] (no sky fixed outside
         the unknowns)."""
         tods = np.asarray(tods)
-        return self._transpose_invn_batch(self.acq.tod_to_device_batch(tods), tods.shape[0],
-                                          nmaps)
+        return self.reduce(self._transpose_invn_batch(self.acq.tod_to_device_batch(tods),
+                                                      tods.shape[0], nmaps))
 
     def rhs(self, nmaps, x_out=None) -> np.ndarray:
         """Cᵀ Hᵀ N⁻¹ (d − H C x_out)."""
         acq = self.acq
         if x_out is None:
-            return self._transpose_invn(self._tod_dev, nmaps)
+            return self.reduce(self._transpose_invn(self._tod_dev, nmaps))
         model = acq.forward_device(acq.maps_to_device(self._to_acq(x_out))).get()
         d = self.tod - model[:, :acq.nsamp]
-        return self._transpose_invn(acq.tod_to_device(d), nmaps)
+        return self.reduce(self._transpose_invn(acq.tod_to_device(d), nmaps))
 
 
 class SpectralImagingProblem:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import io, provenance
+from .. import io, parallel, provenance
 from ..device import get_device
 from ..pointing import Pointing
 from ..pointing_io import load_pointing, save_pointing
@@ -49,16 +49,29 @@ def output_files(cfg, out) -> list:
 
 def write_simulation(sim: Simulation, out) -> list:
     """Write every product of ``sim`` into ``out`` (atomically, file by file); returns
-    the paths written."""
+    the paths written. Under MPI (a simulation whose ranks hold parts of the detectors)
+    the root gathers the TOD and writes everything; the others write nothing."""
     from .. import __version__
     out = Path(out)
     cfg = sim.config
+    comm = parallel.current()
+    if comm.size > 1:                       # the detectors of all the ranks, in order
+        full = {b: dict(tod=comm.gather_rows(r.tod), sigma=comm.gather_rows(r.sigma),
+                        index=comm.gather_rows(r.instrument.detectors.index))
+                for b, r in sim.bands.items()}
+        if not comm.is_root:
+            comm.barrier()                  # until the root has written the files
+            return output_files(cfg, out)
+    else:
+        full = {b: dict(tod=r.tod, sigma=r.sigma, index=r.instrument.detectors.index)
+                for b, r in sim.bands.items()}
     written = [io.save_text(out / "config.toml", cfg.to_toml()),
                save_pointing(out / "pointing.h5", sim.pointing, provenance.record(cfg))]
     tod = {}
     for b, r in sim.bands.items():
         sb, inst = r.subbands, r.instrument
-        tod[b] = dict(tod=r.tod, sigma=r.sigma, detector_index=inst.detectors.index,
+        tod[b] = dict(tod=full[b]["tod"], sigma=full[b]["sigma"],
+                      detector_index=full[b]["index"],
                       nu=sb.nu, dnu=sb.dnu, nu_rec=sb.nu_rec,
                       attrs=dict(band=b, nsub=sb.nsub, nrec=sb.nrec, rule=sb.rule,
                                  kmax=inst.kmax, fraction=inst.fraction, nside=cfg.nside,
@@ -78,6 +91,7 @@ def write_simulation(sim: Simulation, out) -> list:
                    evaluations={str(b): r.nevaluations for b, r in sim.bands.items()},
                    **{k: _jsonable(v) for k, v in sim.summary().items()})
     written.append(io.save_text(out / "summary.json", json.dumps(summary, indent=2)))
+    comm.barrier()
     return written
 
 

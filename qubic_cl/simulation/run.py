@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import parallel
 from ..config import SimulationConfig
 from ..device import get_device, samples_per_item
 from ..instrument.bands import SubBands
@@ -110,11 +111,26 @@ def estimate(cfg: SimulationConfig) -> dict:
             "rate": rate, "device": dev.name}
 
 
-def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print) -> Simulation:
-    """Run the whole simulation (validated config) and return the in-memory result."""
+def _silent(*args, **kwargs):
+    pass
+
+
+def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print,
+                   comm=None) -> Simulation:
+    """Run the whole simulation (validated config) and return the in-memory result.
+
+    comm : communicator (:mod:`qubic_cl.parallel`; default the current one). Under MPI
+    each rank simulates its range of detectors (:func:`parallel.detector_range`): the
+    TOD, σ and instrument of every band are this rank's; the coverage and the number of
+    peak evaluations are summed over the ranks; the sky and the true maps are the same on
+    every rank. The noise of a detector does not depend on the split (its streams are
+    keyed by its packed index)."""
     from tqdm import tqdm
 
     cfg.validate()
+    comm = parallel.current() if comm is None else comm
+    progress = progress and comm.is_root
+    log = log if comm.is_root else _silent
     dtype = np.dtype(cfg.precision)
     timings = {}
     t = time.perf_counter()
@@ -130,6 +146,8 @@ def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print) -> S
     for band in cfg.bands.bands:
         t = time.perf_counter()
         inst = QubicInstrument.from_config(cfg, band)
+        if comm.size > 1:
+            inst = inst.subset(parallel.detector_range(cfg, band, comm))
         sb = SubBands.from_config(cfg, band)
         submaps, true_maps = band_sky(cfg, sb, cmb, templates)
         timings["sky"] += time.perf_counter() - t
@@ -153,6 +171,9 @@ def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print) -> S
             nev += H.nevaluations
             bar.update(sub.ndet)
         bar.close()
+        if comm.size > 1:
+            cov = comm.sum(cov)
+            nev = comm.sum_int(nev)
         timings[f"H {band}"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -166,6 +187,6 @@ def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print) -> S
         timings[f"noise {band}"] = time.perf_counter() - t
         bands[band] = BandSimulation(band, inst, sb, tod, sigma, submaps, true_maps,
                                      cov / cov.max(), nev)
-        log(f"  {band} GHz: {inst.ndet} detectors x {pointing.nsamp} samples, "
+        log(f"  {band} GHz: {cfg.instrument.ndet} detectors x {pointing.nsamp} samples, "
             f"nsub {sb.nsub}, {nev:.3g} peak evaluations in {timings[f'H {band}']:.1f} s")
     return Simulation(cfg, pointing, bands, timings)
