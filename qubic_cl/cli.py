@@ -339,7 +339,8 @@ def _forecast(args):
     results = run_forecast(cfg, cases, out, progress=not args.quiet)
     print("sigma(r):")
     for c, f in results.items():
-        print(f"  case {c} ({f['title']}): {f['sigma_r']:.4f} MCMC, {f['sigma_r_fisher']:.4f}"
+        fis = "-" if f["sigma_r_fisher"] is None else f"{f['sigma_r_fisher']:.4f}"
+        print(f"  case {c} ({f['title']}): {f['sigma_r']:.4f} MCMC, {fis}"
               f" Fisher, <r> = {f['posterior']['r']['mean']:+.4f} (paper {f['paper_sigma_r']})")
         for w in f.get("warnings", []):
             print(f"    warning: {w}")

@@ -241,7 +241,14 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     res = sample(data, icov, model, params, nwalkers=a.nwalkers,
                  nsteps=a.nsteps, discard=a.discard, thin=a.thin, seed=a.seed)
     t_mcmc = time.perf_counter() - t
-    fis = fisher(model, params, icov, fiducial={n: fid[n] for n in params.free_names})
+    try:
+        fis = fisher(model, params, icov, fiducial={n: fid[n] for n in params.free_names})
+    except ValueError as exc:
+        # pinv of an indefinite C (the paper's recipe with few realisations) can make the
+        # Fisher matrix indefinite: the MCMC posterior still exists, the Fisher σ does not
+        fis, fisher_error = None, str(exc)
+    else:
+        fisher_error = None
     kept = a.nsteps - a.discard
     names = params.free_names
     theta_best = best_sample(res.chain, res.log_prob)
@@ -252,7 +259,9 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
                             [p.max for p in params.free],
                             uniform=[p.prior == "uniform" for p in params.free])
         + chi2_warnings(chi2_best, data.size, params.nfree)
-        + chain_length_warnings(res.autocorr_time, kept, names))
+        + chain_length_warnings(res.autocorr_time, kept, names)
+        + ([f"no Fisher σ: {fisher_error} (covariance '{a.covariance}', {icov.negative} "
+            "negative eigenvalue(s))"] if fisher_error else []))
     summary = {
         "case": case.number, "title": case.title, "free": list(params.free_names),
         "maps": [str(x) for x in sp["labels"]], "nspec": int(sp["signal"].shape[1]),
@@ -263,7 +272,8 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         "knox_eigenvalues_raised": nclip,
         "fiducial": {k: float(v) for k, v in fid.items()},
         "posterior": res.summary, "sigma_r": res.summary["r"]["std"],
-        "sigma_r_fisher": float(fis.sigma[0]), "fisher_sigma": fis.as_dict(),
+        "sigma_r_fisher": None if fis is None else float(fis.sigma[0]),
+        "fisher_sigma": None if fis is None else fis.as_dict(),
         "chi2_fiducial": float(res.likelihood.chi2(params.fiducial)[0]),
         "best_fit": {n: float(v) for n, v in zip(names, theta_best)},
         "chi2_best": chi2_best, "ndata": int(data.size), "ndof": ndof,
@@ -277,12 +287,14 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     }
     save_npz(folder / "chain.npz", chain=res.chain, log_prob=res.log_prob,
              names=np.array(params.free_names), data=data, cov=cov,
-             model_fiducial=model.flat(fid_full), fisher_covariance=fis.covariance,
+             model_fiducial=model.flat(fid_full),
+             fisher_covariance=np.full((params.nfree,) * 2, np.nan) if fis is None
+             else fis.covariance,
              param_names=np.array(PARAM_NAMES))
     save_text(folder / "fit.json", json.dumps(summary, indent=1))
     plots.plot_triangle(folder / "triangle.png", res.flat_chain, list(params.free_names),
                         truths=[fid[n] for n in params.free_names],
-                        fisher_cov=fis.covariance,
+                        fisher_cov=None if fis is None else fis.covariance,
                         title=f"case {case.number}: {case.title}")
     nspec, nbins = sp["signal"].shape[1:]
     err = np.sqrt(np.diag(cov)).reshape(nspec, nbins)
@@ -290,10 +302,15 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
                              err, model.flat(fid_full).reshape(nspec, nbins),
                              _pair_labels(list(sp["labels"])))
     log(f"  case {case.number} ({case.title}): sigma(r) = {summary['sigma_r']:.4f} (MCMC), "
-        f"{summary['sigma_r_fisher']:.4f} (Fisher); paper {PAPER_SIGMA_R[case.number]}")
+        f"{_fmt(summary['sigma_r_fisher'])} (Fisher); paper {PAPER_SIGMA_R[case.number]}")
     for w in warnings:
         log(f"  case {case.number}: warning: {w}")
     return summary
+
+
+def _fmt(x) -> str:
+    """σ with 4 decimals, or '-' where there is none."""
+    return "-" if x is None else f"{x:.4f}"
 
 
 def _pair_labels(labels):
@@ -322,6 +339,36 @@ def _write_budget(cfg, nrec, noise, case_number, sp, out, log):
             + ", ".join("-" if r is None else f"{r:.3g}" for r in ratios) + f" ({md})")
 
 
+def data_vector_size(cfg, case) -> tuple:
+    """(number of cross-spectra, number of ℓ bins) of the joint data vector of ``case``:
+    every pair (auto and cross) of its QUBIC and Planck maps, in every bin."""
+    from .spectra import Binning
+    a = cfg.analysis
+    nmaps = case_config(cfg, case).bands.nrec * len(cfg.bands.bands) + \
+        (len(a.planck_channels) if case.planck else 0)
+    nbins = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin).nbins
+    return nmaps * (nmaps + 1) // 2, nbins
+
+
+def check_covariance(cfg, cases):
+    """ValueError, before any work, when ``analysis.covariance = "mc"`` with the full
+    noise covariance cannot be positive definite: ``np.cov`` of n_real realisations has
+    rank ≤ n_real − 1, so a case whose data vector is longer is refused after its hours of
+    Monte-Carlo otherwise."""
+    a = cfg.analysis
+    if a.covariance != "mc" or a.noise_covariance != "full":
+        return
+    for c in cases:
+        nspec, nbins = data_vector_size(cfg, CASES[c])
+        if a.nreal - 1 < nspec * nbins:
+            raise ValueError(
+                f"analysis.covariance = 'mc': case {c}'s data vector has {nspec * nbins} "
+                f"elements ({nspec} spectra × {nbins} bins) but {a.nreal} realisations give a "
+                f"Monte-Carlo covariance of rank ≤ {a.nreal - 1}, never positive definite: "
+                f"use analysis.nreal ≫ {nspec * nbins}, or analysis.covariance = 'paper' "
+                "(pinv) or 'knox', or analysis.noise_covariance = 'ell' or 'diag'")
+
+
 def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
                  log=print) -> dict:
     """Run (or resume) the chain for ``cases``; returns {case: fit summary} and writes
@@ -333,6 +380,7 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
         raise ValueError(f"case: must be among {sorted(CASES)} (got {bad or cases})")
     for c in cases:
         case_config(cfg, CASES[c])               # nrec / nsub consistency, before any work
+    check_covariance(cfg, cases)
     out = Path(cfg.output) / "forecast" if out is None else Path(out)
     with folders.claim(folders.output_folder(out), "qubic-cl forecast", log=log):
         check_output_folder(cfg, out)

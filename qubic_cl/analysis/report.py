@@ -48,7 +48,8 @@ def write_report(cfg, out) -> Path:
         lines.append(
             f"| {c} | {f['title']} | {', '.join(f['free'])} | {len(f['maps'])} | "
             f"{f['nspec']} × {f['nbins']} | {f['fsky']:.4f} | {f['sigma_r']:.4f} | "
-            f"{f['sigma_r_fisher']:.4f} | {p['mean']:+.4f} | {p['upper95']:.4f} | "
+            f"{'-' if f['sigma_r_fisher'] is None else format(f['sigma_r_fisher'], '.4f')} | "
+            f"{p['mean']:+.4f} | {p['upper95']:.4f} | "
             f"{f['acceptance_fraction']:.2f} | {f['kept_steps_over_tau']:.0f} | "
             f"{f['paper_sigma_r']} |")
     lines += ["", "## Warnings", "",

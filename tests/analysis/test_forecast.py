@@ -214,3 +214,21 @@ def test_noise_characterisation(tmp_path, capsys):
     path.write_text(cfg.to_toml())
     assert main(["noise", str(path), "--nrec", "3"]) == 2
     assert "multiple of nrec = 3" in capsys.readouterr().err
+
+
+def test_singular_mc_covariance_refused_before_any_work(tmp_path):
+    """np.cov of n realisations has rank ≤ n − 1: 'mc' with the full noise covariance
+    is refused, naming the case and its vector size, before any Monte-Carlo starts."""
+    from qubic_cl.analysis.forecast import data_vector_size
+    cfg = SimulationConfig(output=str(tmp_path / "run"))          # full scale, 20 real.
+    cfg.analysis.covariance = "mc"
+    nspec, nbins = data_vector_size(cfg, CASES[1])
+    nmaps = len(cfg.bands.bands)                                   # one map per band
+    assert nspec == nmaps * (nmaps + 1) // 2
+    with pytest.raises(ValueError, match=rf"case 1's data vector has {nspec * nbins} "):
+        run_forecast(cfg, (1,), progress=False)
+    assert not (tmp_path / "run").exists()
+    cfg.analysis.nreal = nspec * nbins + 1                          # rank = the size
+    cfg.analysis.noise_covariance = "ell"
+    from qubic_cl.analysis.forecast import check_covariance
+    check_covariance(cfg, (1, 2, 3, 4))                             # 'ell': no limit

@@ -7,7 +7,6 @@ import pytest
 
 from qubic_cl import parallel
 
-
 HERE = Path(__file__).resolve().parent
 
 
