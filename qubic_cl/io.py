@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .parallel import writes_here
+from .parallel import current
 
 __all__ = ["InputFileError", "TOD_FORMAT", "TOD_FORMAT_VERSION", "atomic_write", "load_npz",
            "load_tod", "map_columns", "read_iqu_maps", "read_json", "read_map", "save_map",
@@ -61,12 +61,23 @@ def atomic_write(path, write) -> Path:
     the exception propagates. Returns ``path`` as a :class:`~pathlib.Path`.
 
     Under MPI only the root of the current communicator writes
-    (:func:`qubic_cl.parallel.writes_here`); on the other ranks this returns ``path``
-    without writing.
+    (:func:`qubic_cl.parallel.writes_here`); every rank calls it (the code is the same on
+    all), the others skip the write, and all leave together (a barrier), so that the file
+    exists for every rank that reads it next.
     """
     path = Path(path)
-    if not writes_here():
+    comm = current()
+    if comm.size > 1:
+        try:
+            if comm.is_root:
+                _atomic_write(path, write)
+        finally:
+            comm.barrier()
         return path
+    return _atomic_write(path, write)
+
+
+def _atomic_write(path: Path, write) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     # a unique name, created by the writer itself (so with the user's umask permissions)
     tmp = str(path.parent / f".{path.name}.{uuid.uuid4().hex}.part")

@@ -27,7 +27,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["SerialComm", "MPIComm", "world", "current", "using", "writes_here",
+__all__ = ["SerialComm", "MPIComm", "world", "current", "using", "writes_here", "is_file",
            "launched_by_mpi", "local_rank", "split_costs", "detector_costs", "detector_range",
            "local_rows"]
 
@@ -218,6 +218,17 @@ def using(comm):
         yield comm
     finally:
         _CURRENT.pop()
+
+
+def is_file(path) -> bool:
+    """Whether ``path`` is a file, as the root of the current communicator sees it (a
+    collective under MPI): every rank takes the same branch of a "compute it unless it is
+    there" step, whose write the root makes while the others wait at its barrier."""
+    from pathlib import Path
+    comm = current()
+    if comm.size == 1:
+        return Path(path).is_file()
+    return bool(comm.bcast(Path(path).is_file() if comm.is_root else None))
 
 
 def writes_here() -> bool:

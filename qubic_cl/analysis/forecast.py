@@ -61,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import folders, provenance
+from .. import folders, parallel, provenance
 from ..io import load_npz
 from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
 from .montecarlo import check_output_folder, noise_maps
@@ -78,7 +78,7 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
     from ..io import save_npz
     c = case_config(cfg, case)
     path = out / f"sky_{'cmb_dust' if case.dust else 'cmb'}_nrec{c.bands.nrec}.npz"
-    if not path.is_file():
+    if not parallel.is_file(path):
         c.noise.enabled = False
         c.mapmaking.planck_noise = False
         t = time.perf_counter()
@@ -122,7 +122,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     channels = list(a.planck_channels) if case.planck else []
     key = _binning_key(cfg, case, channels)
     path = out / f"case{case.number}" / "spectra.npz"
-    if path.is_file():
+    if parallel.is_file(path):
         cached = load_npz(path, hint=RECOMPUTE)
         if str(cached.get("key")) == key:
             log(f"  case {case.number}: spectra already computed, reused ({path})")

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
 from ..config import RENAMED
 from ..io import InputFileError, load_npz, read_json
 from ..mapmaking.deflation import Recycler
@@ -83,7 +84,6 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     returns once every file is written."""
     from tqdm import tqdm
 
-    from .. import parallel
     from ..end_to_end import simulate_and_reconstruct, simulate_and_reconstruct_batch
     from ..mapmaking.pipeline import batch_size
     from ..scanning import nsamp_from_config
@@ -116,7 +116,7 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         # to rebuild the space when its file is gone.
         recycle = Recycler(nvec, out / f".deflation_{nvec}.npz", harvest=_harvest(cfg),
                            chunk=kb)
-        if not recycle.path.is_file():
+        if not parallel.is_file(recycle.path):
             log(f"  deflation: {nvec} Ritz vectors from the solve of realisation 0")
             c0 = noise_config(cfg, 0)
             with parallel.using(comm):
@@ -229,7 +229,7 @@ def check_output_folder(cfg, out):
     out = Path(out)
     f = out / "forecast_config.json"
     mine = _fingerprint(cfg)
-    if f.is_file():
+    if parallel.is_file(f):
         theirs = read_json(f)
         for (section, old), new in RENAMED.items():     # records of earlier versions
             if old in theirs.get(section, {}):

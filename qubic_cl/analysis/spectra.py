@@ -35,6 +35,8 @@ import healpy as hp
 import numpy as np
 import pymaster as nmt
 
+from .. import parallel
+
 __all__ = ["Binning", "CrossSpectra", "effective_fsky", "full_from_upper", "make_mask",
            "spectrum_pairs", "upper_triangle"]
 
@@ -339,7 +341,7 @@ class CrossSpectra:
             self.stats.memory_hits += 1
             return w
         path = self._cache_file(*key) if self.cache_dir is not None else None
-        if path is not None and path.exists():
+        if path is not None and parallel.is_file(path):
             try:
                 w = nmt.NmtWorkspace.from_file(str(path))
                 self.stats.loaded += 1

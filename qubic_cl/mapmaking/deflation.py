@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
+
 __all__ = ["KrylovRecorder", "Deflation", "Recycler"]
 
 
@@ -225,7 +227,7 @@ class Recycler:
 
     def get(self, shape):
         """The deflation space for unknowns of ``shape``, or None if not built yet."""
-        if self.space is None and self.path is not None and self.path.is_file():
+        if self.space is None and self.path is not None and parallel.is_file(self.path):
             self.space = Deflation.load(self.path, shape)
         if self.space is not None and self.space.shape != tuple(shape):
             raise ValueError(f"deflation: built for unknowns of shape {self.space.shape}, "

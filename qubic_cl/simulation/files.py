@@ -50,7 +50,8 @@ def output_files(cfg, out) -> list:
 def write_simulation(sim: Simulation, out) -> list:
     """Write every product of ``sim`` into ``out`` (atomically, file by file); returns
     the paths written. Under MPI (a simulation whose ranks hold parts of the detectors)
-    the root gathers the TOD and writes everything; the others write nothing."""
+    the root gathers the TOD and writes everything; the others go through the same
+    calls, which write nothing there (:func:`qubic_cl.io.atomic_write`)."""
     from .. import __version__
     out = Path(out)
     cfg = sim.config
@@ -59,9 +60,6 @@ def write_simulation(sim: Simulation, out) -> list:
         full = {b: dict(tod=comm.gather_rows(r.tod), sigma=comm.gather_rows(r.sigma),
                         index=comm.gather_rows(r.instrument.detectors.index))
                 for b, r in sim.bands.items()}
-        if not comm.is_root:
-            comm.barrier()                  # until the root has written the files
-            return output_files(cfg, out)
     else:
         full = {b: dict(tod=r.tod, sigma=r.sigma, index=r.instrument.detectors.index)
                 for b, r in sim.bands.items()}
@@ -91,7 +89,6 @@ def write_simulation(sim: Simulation, out) -> list:
                    evaluations={str(b): r.nevaluations for b, r in sim.bands.items()},
                    **{k: _jsonable(v) for k, v in sim.summary().items()})
     written.append(io.save_text(out / "summary.json", json.dumps(summary, indent=2)))
-    comm.barrier()
     return written
 
 

@@ -189,3 +189,24 @@ def test_montecarlo_groups_equal_single_process(comm, shared_tmp, group_size):
     again = run_noise_realizations(cfg, 4, shared_tmp / "mpi", progress=False,
                                    log=lambda *a: None, comm=comm)
     assert [p.stat().st_mtime_ns for p in again] == [p.stat().st_mtime_ns for p in paths]
+
+
+def test_montecarlo_continues_with_another_number_of_ranks(comm, shared_tmp):
+    """Two realisations by one process, then four by two ranks in two groups: the first
+    two are not redone, the last two are those of a single process."""
+    cfg = _cfg(batch=1, group_size=1)
+    cfg.bands.bands, cfg.instrument.ndet = [150], 20
+    cfg.validate()
+    folder = shared_tmp / "restart"
+    if comm.is_root:
+        with parallel.using(SERIAL):
+            run_noise_realizations(cfg, 2, folder, progress=False, log=lambda *a: None,
+                                   comm=SERIAL)
+    comm.barrier()
+    before = comm.bcast([p.stat().st_mtime_ns for p in sorted(folder.glob("noise_*.npz"))])
+    paths = run_noise_realizations(cfg, 4, folder, progress=False, log=lambda *a: None,
+                                   comm=comm)
+    assert [p.stat().st_mtime_ns for p in paths[:2]] == before
+    ref = run_noise_realizations(cfg, 4, shared_tmp / f"ref{comm.rank}", progress=False,
+                                 log=lambda *a: None, comm=SERIAL)
+    assert np.array_equal(load_realizations(paths)["maps"], load_realizations(ref)["maps"])
