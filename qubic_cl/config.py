@@ -284,8 +284,10 @@ class AnalysisConfig:
     planck_beam: bool = False     # smooth the Planck-like maps by their beams
                                   # (then beam-equalised pairs)
     nrec_spectral_imaging: int = 2   # maps per physical band in case 4
-    covariance: str = "mc"        # mc: MC noise + sample variance | knox: analytic | paper:
-                                  # the reference's (fsky 0.015, pinv); see COVARIANCES
+    covariance: str = "knox"      # knox: analytic (positive definite at any nreal; the
+                                  # default since mc needs nreal > the 48-576 elements of
+                                  # the data vectors) | mc: MC noise + sample variance |
+                                  # paper: the reference's (fsky 0.015, pinv); COVARIANCES
     noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)
     sample_variance: bool = True
     fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask
