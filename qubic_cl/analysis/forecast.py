@@ -138,10 +138,14 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     cs = CrossSpectra(mask, binning, fwhm, cache_dir=out / "workspaces")
     psky = (_planck_sky(case_config(cfg, case), case, channels, a.planck_beam)
             if channels else None)
-    S, N = [], []
     t = time.perf_counter()
-    for k in tqdm(range(a.nreal), desc=f"spectra case {case.number}", unit="real",
-                  disable=not progress, leave=False):
+    # Under MPI the ranks share the realisations (k = rank, rank + size, ...); the
+    # workspaces are made first on every rank, the same collective steps on all.
+    comm = parallel.current()
+    cs.prepare()
+    mine = {}
+    for k in tqdm(range(comm.rank, a.nreal, comm.size), desc=f"spectra case {case.number}",
+                  unit="real", disable=not (progress and comm.is_root), leave=False):
         n = noise["maps"][k].astype(np.float64)
         s = sky["maps"] + n
         if channels:
@@ -149,8 +153,10 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
                            for ch in channels])
             n = np.concatenate([n, pn])
             s = np.concatenate([s, psky + pn])
-        S.append(upper_triangle(cs.compute(s)))
-        N.append(upper_triangle(cs.compute(n)))
+        mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)))
+    done = {k: v for part in comm.allgather(mine) for k, v in part.items()}
+    S = [done[k][0] for k in range(a.nreal)]
+    N = [done[k][1] for k in range(a.nreal)]
     nus = np.concatenate([sky["nus"], np.array(channels, float) * 1e9])
     labels = [f"QUBIC {nu / 1e9:.1f} GHz" for nu in sky["nus"]] + \
              [f"Planck {c} GHz" for c in channels]

@@ -353,7 +353,7 @@ class CrossSpectra:
                                                           **self._field_kwargs(key[1]))
             w = nmt.NmtWorkspace.from_fields(f1, f2, self.binning.nmt_bin)
             self.stats.computed += 1
-            if path is not None:
+            if path is not None and parallel.current().is_root:     # one writer
                 tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
                 w.write_to(str(tmp))
                 os.replace(tmp, path)

@@ -210,3 +210,30 @@ def test_montecarlo_continues_with_another_number_of_ranks(comm, shared_tmp):
     ref = run_noise_realizations(cfg, 4, shared_tmp / f"ref{comm.rank}", progress=False,
                                  log=lambda *a: None, comm=SERIAL)
     assert np.array_equal(load_realizations(paths)["maps"], load_realizations(ref)["maps"])
+
+
+def test_forecast_spectra_shared_over_ranks_equal_single_process(comm, shared_tmp):
+    """The spectra stage of a forecast splits the realisations over the ranks: the
+    spectra of every realisation are those of one process (up to the solver's error in
+    the maps), and σ(r) agrees."""
+    from qubic_cl.analysis.forecast import run_forecast
+    from qubic_cl.io import load_npz
+    cfg = SimulationConfig(nside=32, precision="float64")
+    cfg.instrument.ndet, cfg.pointing.npointings = 30, 120
+    cfg.bands.nsub, cfg.mapmaking.tol, cfg.mapmaking.mc_tol = 2, 1e-9, 1e-9
+    a = cfg.analysis
+    a.nreal, a.nlb, a.lmin, a.aposize, a.covariance = 5, 10, 20.0, 8.0, "knox"
+    a.nwalkers, a.nsteps, a.discard = 16, 200, 50
+    cfg.validate()
+    got = run_forecast(cfg, (1,), shared_tmp / "mpi", progress=False, log=lambda *a: None)
+    if comm.is_root:
+        with parallel.using(SERIAL):
+            ref = run_forecast(cfg, (1,), shared_tmp / "serial", progress=False,
+                               log=lambda *a: None)
+        sp = load_npz(shared_tmp / "mpi" / "case1" / "spectra.npz")
+        sp_ref = load_npz(shared_tmp / "serial" / "case1" / "spectra.npz")
+        for name in ("signal", "noise"):
+            scale = np.max(np.abs(sp_ref[name]))
+            assert np.max(np.abs(sp[name] - sp_ref[name])) <= 1e-6 * scale
+        f, f_ref = got[1]["sigma_r_fisher"], ref[1]["sigma_r_fisher"]
+        assert abs(f - f_ref) <= 1e-3 * f_ref
