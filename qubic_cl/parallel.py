@@ -15,9 +15,10 @@ reproducible for a fixed number of ranks (``MPI_Allreduce`` does not promise an 
 The PCG then runs identically on every rank.
 
 Files: only the root of the current communicator (:func:`current`, set by
-:func:`using`) writes (``qubic_cl.io.atomic_write`` asks :func:`writes_here`); the
-others skip the write. Realisation groups (:meth:`MPIComm.split`) make each group's root
-the writer of its own realisations.
+:func:`using`) writes; ``qubic_cl.io.atomic_write`` skips the write on the others and
+ends with a barrier, and decisions of the kind "compute it unless its file is there" take
+the root's view (:func:`is_file`), so every rank takes the same branch. Realisation groups
+(:meth:`MPIComm.split`) make each group's root the writer of its own realisations.
 """
 from __future__ import annotations
 
