@@ -61,6 +61,5 @@ def test_group_size_is_validated():
     cfg.mapmaking.group_size = -1
     with pytest.raises(ConfigError, match="mapmaking.group_size"):
         cfg.validate()
-    with pytest.raises(ValueError, match="does not divide the 1 MPI ranks"):
-        realization_groups(parallel.SerialComm(), 2)
-    assert realization_groups(parallel.SerialComm(), 0)[:2] == (1, 0)
+    for g in (0, 1, 4):                  # one process is one group, whatever group_size
+        assert realization_groups(parallel.SerialComm(), g)[:2] == (1, 0)

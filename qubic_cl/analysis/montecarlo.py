@@ -65,7 +65,11 @@ def noise_config(cfg, k: int):
 
 def realization_groups(comm, group_size: int):
     """(number of groups, this rank's group index, its group communicator) of ``comm``
-    split into groups of ``group_size`` consecutive ranks (0: one group)."""
+    split into groups of ``group_size`` consecutive ranks (0: one group). A single
+    process is one group whatever ``group_size`` (a cluster's configuration file runs
+    unchanged on a laptop)."""
+    if comm.size == 1:
+        return 1, 0, comm
     g = group_size or comm.size
     if comm.size % g:
         raise ValueError(f"mapmaking.group_size: {g} does not divide the {comm.size} MPI "

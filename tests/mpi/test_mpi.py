@@ -237,3 +237,11 @@ def test_forecast_spectra_shared_over_ranks_equal_single_process(comm, shared_tm
             assert np.max(np.abs(sp[name] - sp_ref[name])) <= 1e-6 * scale
         f, f_ref = got[1]["sigma_r_fisher"], ref[1]["sigma_r_fisher"]
         assert abs(f - f_ref) <= 1e-3 * f_ref
+
+
+def test_group_size_must_divide_the_ranks(comm):
+    from qubic_cl.analysis.montecarlo import realization_groups
+    with pytest.raises(ValueError, match=f"does not divide the {comm.size} MPI ranks"):
+        realization_groups(comm, comm.size + 1)
+    n, g, group = realization_groups(comm, 1)
+    assert n == comm.size and g == comm.rank and group.size == 1
