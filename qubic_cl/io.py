@@ -61,7 +61,7 @@ def atomic_write(path, write) -> Path:
     the exception propagates. Returns ``path`` as a :class:`~pathlib.Path`.
 
     Under MPI only the root of the current communicator writes
-    (:func:`qubic_cl.parallel.writes_here`); every rank calls it (the code is the same on
+    (:func:`qubic_cl.parallel.current`); every rank calls it (the code is the same on
     all), the others skip the write, and all leave together (a barrier), so that the file
     exists for every rank that reads it next.
     """

@@ -28,7 +28,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["SerialComm", "MPIComm", "world", "current", "using", "writes_here", "is_file",
+__all__ = ["SerialComm", "MPIComm", "world", "current", "using", "root_log", "is_file",
            "launched_by_mpi", "local_rank", "split_costs", "detector_costs", "detector_range",
            "local_rows"]
 
@@ -107,9 +107,6 @@ class SerialComm:
     def split(self, color: int, key: int = 0):
         return self
 
-    def any(self, flag: bool) -> bool:
-        return bool(flag)
-
 
 class MPIComm:
     """An mpi4py communicator with the collectives qubic_cl needs (all collective: every
@@ -177,9 +174,6 @@ class MPIComm:
         ``key``, then world rank)."""
         return MPIComm(self.comm.Split(int(color), int(key)))
 
-    def any(self, flag: bool) -> bool:
-        return any(self.comm.allgather(bool(flag)))
-
 
 _WORLD = None
 _CURRENT: list = []
@@ -232,9 +226,15 @@ def is_file(path) -> bool:
     return bool(comm.bcast(Path(path).is_file() if comm.is_root else None))
 
 
-def writes_here() -> bool:
-    """Whether this process writes files: the root of the current communicator."""
-    return current().is_root
+def _silent(*args, **kwargs):
+    pass
+
+
+def root_log(log, comm=None):
+    """``log`` on the root of ``comm`` (default :func:`current`), a no-op on the other
+    ranks: every message once."""
+    comm = current() if comm is None else comm
+    return log if comm.is_root else _silent
 
 
 # --- the detector split ----------------------------------------------------------------

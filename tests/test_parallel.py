@@ -20,7 +20,8 @@ def test_serial_comm_is_the_identity():
 def test_a_plain_process_is_serial():
     assert not parallel.launched_by_mpi() or parallel.world().size > 1
     with parallel.using(parallel.SerialComm()) as c:
-        assert parallel.current() is c and parallel.writes_here()
+        assert parallel.current() is c and parallel.current().is_root
+        assert parallel.root_log(print) is print
 
 
 @pytest.mark.parametrize("nparts", [1, 2, 3, 7, 16])

@@ -95,7 +95,7 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         raise ValueError(f"nreal: must be an integer >= 1 (got {nreal!r})")
     comm = parallel.current() if comm is None else comm
     ngroups, g, group = realization_groups(comm, cfg.mapmaking.group_size)
-    log = log if comm.is_root else _silent
+    log = parallel.root_log(log, comm)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"noise_{k:04d}.npz" for k in range(nreal)]
@@ -159,10 +159,6 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         dt = time.perf_counter() - t_all
         log(f"  {len(todo)} noise realisations in {dt:.0f} s ({dt / len(todo):.1f} s each)")
     return paths
-
-
-def _silent(*args, **kwargs):
-    pass
 
 
 def _save_realization(path, c, rec):

@@ -164,7 +164,6 @@ class System:
     sigmas: list = field(default_factory=list)
     #: {band: the range of packed detectors this rank holds} (all of them in one process)
     rows: dict = field(default_factory=dict)
-    comm: object = None
 
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
@@ -185,7 +184,7 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     from tqdm import tqdm
 
     comm = parallel.current() if comm is None else comm
-    log = log if comm.is_root else _silent
+    log = parallel.root_log(log, comm)
     with parallel.using(comm):
         sys_ = build_system(cfg, pointing, tods, true_maps, comm=comm)
         m = cfg.mapmaking
@@ -261,12 +260,8 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
     comm = parallel.current() if comm is None else comm
     with parallel.using(comm):
         return _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint,
-                                  progress and comm.is_root, log if comm.is_root else _silent,
+                                  progress and comm.is_root, parallel.root_log(log, comm),
                                   recycle, comm)
-
-
-def _silent(*args, **kwargs):
-    pass
 
 
 def _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint, progress, log,
@@ -429,8 +424,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None,
         n = cfg.noise
         invn = InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
                     nsamp_pad=acq.nsamp_pad, dtype=dtype)
-        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv,
-                                 comm if comm.size > 1 else None))
+        blocks.append(QubicBlock(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv, comm))
         acqs.append(acq)
         sbs.append(sb)
         band_of_map += [band] * nrec
@@ -481,7 +475,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None,
     timings["preconditioner"] = time.perf_counter() - t
 
     return System(problem, b, M, nus, fwhm_rec, band_of_map, coverage, seenpix, truth, timings,
-                  corrections, sbs, sigmas, rows, comm)
+                  corrections, sbs, sigmas, rows)
 
 
 def make_preconditioner(kind: str, problem: SpectralImagingProblem, subbands, sigmas):

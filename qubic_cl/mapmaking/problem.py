@@ -69,7 +69,7 @@ class QubicBlock:
     comm : communicator (:mod:`qubic_cl.parallel`) whose ranks hold the other detectors
         of the focal plane: ``acq``, ``invn`` and ``tod`` are this rank's detectors, and
         every map-domain result (Hᵀ N⁻¹ H m, the right-hand side) is summed over the ranks
-        (ordered float64 sum). None: all the detectors are here.
+        (ordered float64 sum). None or one rank: all the detectors are here.
     """
 
     acq: object

@@ -111,10 +111,6 @@ def estimate(cfg: SimulationConfig) -> dict:
             "rate": rate, "device": dev.name}
 
 
-def _silent(*args, **kwargs):
-    pass
-
-
 def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print,
                    comm=None) -> Simulation:
     """Run the whole simulation (validated config) and return the in-memory result.
@@ -130,7 +126,7 @@ def run_simulation(cfg: SimulationConfig, progress: bool = True, log=print,
     cfg.validate()
     comm = parallel.current() if comm is None else comm
     progress = progress and comm.is_root
-    log = log if comm.is_root else _silent
+    log = parallel.root_log(log, comm)
     dtype = np.dtype(cfg.precision)
     timings = {}
     t = time.perf_counter()
