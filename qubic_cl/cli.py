@@ -310,7 +310,9 @@ def _spectra(args):
                              "replace them (the cached workspaces are kept)")
         folders.replace(out, PRODUCT_FILES)
         t0 = time.perf_counter()
-        sp = reconstruction_spectra(rec, out, aposize_deg=args.aposize)
+        a = cfg.analysis
+        sp = reconstruction_spectra(rec, out, aposize_deg=a.aposize if args.aposize is None
+                                    else args.aposize, nlb=a.nlb, lmin=a.lmin, lmax=a.lmax)
     r = sp.result
     print(f"BB cross-spectra of {rec.maps.shape[0]} maps ({len(r['pairs'])} pairs), "
           f"{len(r['ell_eff'])} bins from l_eff = {r['ell_eff'][0]:.1f}, in "
@@ -368,7 +370,7 @@ _HELP = {
     "quiet": "no progress bars",
     "small": "start from the built-in small configuration (the four cases in minutes)",
     "paper": "start from the paper-era production configuration (spec 9.2: repeat "
-             "pointing, 4998 samples, nsub 12, fraction 1, coverage cut 0.15, PCG 100 "
+             "pointing, 4998 samples, nsub 6 per band, fraction 1, coverage cut 0.15, PCG 100 "
              "iterations, 3 years)",
     "memory": "run even when the memory estimate exceeds the memory available",
 }
@@ -432,8 +434,9 @@ def main(argv=None) -> int:
     _common(sp, "simulation folder (default: the config's 'output')")
     sp.add_argument("--input", help="reconstruction folder (default <out>/reconstruction)")
     sp.add_argument("--recout", help="output folder (default <out>/spectra)")
-    sp.add_argument("--aposize", type=_degrees, default=10.0,
-                    help="C1 apodisation of the patch mask [deg], >= 0 (default 10)")
+    sp.add_argument("--aposize", type=_degrees, default=None,
+                    help="C1 apodisation of the patch mask [deg], >= 0 (default: "
+                         "analysis.aposize, 10); the bins are analysis.nlb, lmin, lmax")
     sp.add_argument("--force", action="store_true",
                     help="replace earlier spectra in the output folder")
     for name, helptext in (("fit", "sigma(r) of one of the paper's four cases"),

@@ -17,6 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+#: bolometer time constant [s] (spec 1.4). R_τ (spec 3.1: y_i = w y_(i-1) + (1 - w) x_i,
+#: w = exp(-period / τ)) is not applied: sampling periods below MIN_PERIOD are refused,
+#: where w > exp(-16) = 1.1e-7 would make it differ from the identity.
+TAU_BOLOMETER = 0.01
+MIN_PERIOD = 0.16
+
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
            "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "SimulationConfig",
            "STRATEGIES", "ESTIMATORS", "apply_overrides"]
@@ -111,7 +117,10 @@ class PointingConfig:
                  self.hwp_stepsize)
         _require(isinstance(self.nhwp_angles, int) and self.nhwp_angles >= 1,
                  f"{p}.nhwp_angles", "must be an integer >= 1", self.nhwp_angles)
-        _require(self.period > 0, f"{p}.period", "must be > 0 s", self.period)
+        _require(self.period >= MIN_PERIOD, f"{p}.period",
+                 f"must be >= {MIN_PERIOD} s: the bolometer time constant τ = {TAU_BOLOMETER} s "
+                 "(spec 1.4, R_τ of 3.1) is not modelled, which is exact to "
+                 "w = exp(-period/τ) <= 1.1e-7 only for period >= 16 τ", self.period)
         for name in ("duration", "angspeed", "angspeed_psi"):
             _require(getattr(self, name) > 0, f"{p}.{name}", "must be > 0", getattr(self, name))
         _require(self.maxpsi >= 0, f"{p}.maxpsi", "must be >= 0 deg", self.maxpsi)
@@ -276,6 +285,8 @@ class AnalysisConfig:
 
     nreal: int = 20               # noise Monte-Carlo realisations per nrec (20 in the paper's fit)
     aposize: float = 10.0         # C1 apodisation of the patch mask [deg]
+    mask_cut: float = 0.0         # spectra mask: coverage / max > mask_cut (spec 8.1);
+                                  # 0: the map-making patch (coverage_cut, HEAD); paper 0.2
     nlb: int = 30                 # bin width Delta_ell
     lmin: float = 40.0            # smallest ell_eff kept
     lmax: int = 0                 # end of the binned range (0: 2 nside)
@@ -302,6 +313,8 @@ class AnalysisConfig:
         _require(isinstance(self.nreal, int) and self.nreal >= 2, f"{p}.nreal",
                  "must be an integer >= 2", self.nreal)
         _require(self.aposize >= 0, f"{p}.aposize", "must be >= 0 deg", self.aposize)
+        _require(0 <= self.mask_cut < 1, f"{p}.mask_cut",
+                 "must be in [0, 1) (0: the map-making patch)", self.mask_cut)
         _require(isinstance(self.nlb, int) and self.nlb >= 1, f"{p}.nlb",
                  "must be an integer >= 1", self.nlb)
         _require(self.lmin >= 0, f"{p}.lmin", "must be >= 0", self.lmin)
@@ -371,6 +384,9 @@ class SimulationConfig:
         a = self.analysis
         _require(a.lmax <= 3 * self.nside - 1, "analysis.lmax",
                  f"must be <= 3 nside - 1 = {3 * self.nside - 1}", a.lmax)
+        _require(a.mask_cut == 0 or a.mask_cut >= m.coverage_cut, "analysis.mask_cut",
+                 f"must be 0 or in [mapmaking.coverage_cut = {m.coverage_cut}, 1): the "
+                 "spectra mask lies inside the reconstructed patch", a.mask_cut)
         return self
 
     # --- TOML ------------------------------------------------------------------------

@@ -71,21 +71,38 @@ def test_paper_preset(tmp_path, capsys):
     cfg = SimulationConfig.from_toml(path)
     assert cfg.nside == 256 and cfg.bands.bands == [150, 220]
     assert cfg.pointing.strategy == "repeat" and cfg.pointing.nhwp_angles == 3
-    assert cfg.bands.nsub == 12 and cfg.instrument.kmax == 8
+    assert cfg.bands.nsub == 6 and cfg.instrument.kmax == 8
     assert cfg.instrument.fraction == 1.0 and cfg.mapmaking.coverage_cut == 0.15
     assert cfg.mapmaking.maxiter == 100 and cfg.noise.effective_duration == 3.0
     assert cfg.noise.detector_nep == 4.7e-17 and cfg.analysis.covariance == "paper"
-    assert cfg.analysis.nreal == 20
+    assert cfg.analysis.nreal == 20 and cfg.analysis.mask_cut == 0.2
     capsys.readouterr()
     out = tmp_path / "dry"
     assert main(["run", "--paper", "--out", str(out), "--dry-run", "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "repeat pointing (4998 samples)" in text and "nsub 12/band" in text
+    assert "repeat pointing (4998 samples)" in text and "nsub 6/band" in text
     assert "PCG ~" in text and "at most 100 iterations" in text
     assert not out.exists()
     assert main(["forecast", "--paper", "--small"]) == 2
     assert main(["run", str(path), "--paper", "--dry-run"]) == 2
     assert "give one of" in capsys.readouterr().err
+
+
+def test_paper_preset_frequencies():
+    """The preset's sub-bands are the spec's PAPER-ERA ones: the reference's nsub 12 counts
+    both bands (spec 4.2), so 6 trapezoid nodes per band, and its reconstructed
+    frequencies for nrec 2 and 4 in all (spec 4.3)."""
+    from qubic_cl.analysis.cases import paper_config
+    from qubic_cl.instrument.bands import sub_bands
+    b = paper_config().bands
+    assert b.rule == "trapezoid"
+    nodes = sub_bands(150, b.nsub, 1, b.rule).nu / 1e9
+    assert nodes[0] == pytest.approx(131.25) and nodes[-1] == pytest.approx(168.75)
+    for nrec, expected in ((1, [149.3724, 219.0795]),
+                           (2, [138.1319, 160.6129, 202.5934, 235.5656])):
+        got = np.concatenate([sub_bands(band, b.nsub, nrec, b.rule).nu_rec / 1e9
+                              for band in b.bands])
+        assert np.allclose(got, expected, atol=1e-4)
 
 
 def test_config_file(tmp_path):
@@ -125,5 +142,11 @@ def test_run_then_spectra(tmp_path, capsys):
         assert f["Dl_BB"].shape[:2] == (1, 1) and f["Nl_BB"].shape == f["Dl_BB"].shape
         assert np.all(np.isfinite(f["Dl_BB"]))
     assert (out / "spectra" / "spectra_bb.png").stat().st_size > 0
+    # the [analysis] binning is honoured (it was always Δℓ = 30 from ℓ_eff 40)
+    assert main(["spectra", "--out", str(out), "--aposize", "0", "--force",
+                 "--set", "analysis.nlb=10", "--set", "analysis.lmin=15.0"]) == 0
+    with np.load(out / "spectra" / "spectra.npz") as f:
+        ell = f["ell_eff"]
+    assert np.allclose(np.diff(ell), 10) and 15 <= ell[0] < 25
     assert main(["spectra", "--out", str(tmp_path / "nothing")]) == 2
     assert "run qubic-cl reconstruct first" in capsys.readouterr().err

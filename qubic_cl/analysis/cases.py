@@ -70,22 +70,27 @@ def paper_config():
     """The paper-era production settings (spec 9.2, PAPER-ERA column; gotchas 3 and 4).
 
     Repeat pointing (1666 directions × HWP 0°, 30°, 60°: ``npointings`` 5000 → 4998
-    samples), nsub 12 per band, kmax 8 with fraction 1.0 (the params said 0.99, but the
-    paper-era code did not forward it: 87 / 190 peaks per detector at 150 / 220 GHz),
+    samples), nsub 6 per band (the reference's ``nsub_in = nsub_out = 12`` counts the
+    sub-acquisitions of both bands, spec 4.2), kmax 8 with fraction 1.0 (the params said
+    0.99, but the paper-era code did not forward it: 87 / 190 peaks per detector at
+    150 / 220 GHz),
     coverage cut 0.15, 3 years, nside 256, and the PCG stopped at 100 iterations as there
-    (tolerance 1e-12, Monte-Carlo solves included). The likelihood is the reference's
-    (``analysis.covariance = "paper"``: 20 realisations, f_sky 0.015, pinv).
+    (tolerance 1e-12, Monte-Carlo solves included). The spectra mask is coverage / max
+    > 0.2 as in the PAPER-ERA spectra (spec 8.1), inside the 0.15 map-making patch. The
+    likelihood is the reference's (``analysis.covariance = "paper"``: 20 realisations,
+    f_sky 0.015, pinv).
     """
     from ..config import SimulationConfig
     cfg = SimulationConfig(nside=256, precision="float32", output="qubic_cl_paper")
     cfg.pointing.strategy, cfg.pointing.npointings = "repeat", 5000
-    cfg.bands.nsub = 12
+    cfg.bands.nsub = 6             # spec 9.2's nsub 12 is for both bands (4.2)
     cfg.instrument.kmax, cfg.instrument.fraction = 8, 1.0
     cfg.noise.effective_duration = 3.0
     m = cfg.mapmaking
     m.coverage_cut, m.maxiter, m.tol, m.mc_tol = 0.15, 100, 1e-12, 1e-12
     a = cfg.analysis
     a.nreal, a.covariance = 20, "paper"
+    a.mask_cut = 0.2               # PAPER-ERA spectra: coverage / max > 0.2 (spec 8.1)
     return cfg.validate()
 
 
@@ -124,11 +129,13 @@ def fiducial(cfg, case: Case) -> dict:
 
 def parameter_config(cfg, case: Case) -> dict:
     """ParameterSet config of a case: the free parameters with uniform priors (spec 8.4:
-    r in [−1, 1], A_d in [0, 10] (wider if the truth needs it), α_d in [−10, 10]),
-    walkers started near the truth; everything else fixed at its true value."""
+    r in [−1, 1], A_d in [0, 10], α_d in [−10, 10]), walkers started near the truth;
+    everything else fixed at its true value. Only a true A_d above 5 µK² widens the A_d
+    box, to [0, 2 A_d], so that the truth stays inside it (it was [0, max(10, 5 A_d)]
+    before, 22 at the default 4.4)."""
     fid = fiducial(cfg, case)
     out = {k: float(v) for k, v in fid.items()}
-    boxes = {"r": (-1.0, 1.0, 0.01), "A_d": (0.0, max(10.0, 5 * fid["A_d"]), 0.1),
+    boxes = {"r": (-1.0, 1.0, 0.01), "A_d": (0.0, max(10.0, 2 * fid["A_d"]), 0.1),
              "alpha_d": (-10.0, 10.0, 0.05)}
     for name in case.free:
         lo, hi, w = boxes[name]

@@ -84,8 +84,8 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         t = time.perf_counter()
         _, rec = simulate_and_reconstruct(c)             # no progress bars, silent
         save_npz(path, maps=rec.maps, true_maps=rec.true_maps, nus=rec.nus, fwhm=rec.fwhm,
-                 bands=rec.bands, seenpix=rec.seenpix, niter=rec.niter,
-                 converged=rec.converged)
+                 bands=rec.bands, seenpix=rec.seenpix, coverage=rec.coverage,
+                 niter=rec.niter, converged=rec.converged)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
             f"{time.perf_counter() - t:.0f} s")
     else:
@@ -107,8 +107,28 @@ def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
 
 def _binning_key(cfg, case, channels) -> str:
     a = cfg.analysis
-    return json.dumps([a.aposize, a.nlb, a.lmin, a.lmax, a.nreal,
-                       list(channels) if case.planck else [], a.planck_beam])
+    key = [a.aposize, a.nlb, a.lmin, a.lmax, a.nreal,
+           list(channels) if case.planck else [], a.planck_beam]
+    if a.mask_cut:                  # appended only when set: earlier caches stay valid
+        key.append(a.mask_cut)
+    return json.dumps(key)
+
+
+def _spectra_patch(cfg, noise, sky) -> np.ndarray:
+    """(npix,) bool patch of the spectra mask (spec 8.1): the map-making seenpix, or
+    with ``analysis.mask_cut`` the pixels of normalised coverage > mask_cut (PAPER-ERA:
+    0.2 whatever the map-making cut)."""
+    seen = noise["seenpix"]
+    if not np.array_equal(seen, sky["seenpix"]):
+        raise ValueError("the noise and sky reconstructions have different patches")
+    cut = cfg.analysis.mask_cut
+    if not cut:
+        return seen
+    if "coverage" not in sky:
+        raise ValueError(f"analysis.mask_cut = {cut} needs the coverage, which sky "
+                         "reconstructions of earlier versions did not store: "
+                         "delete the sky_*.npz of the forecast folder and run again")
+    return sky["coverage"] > cut
 
 
 def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
@@ -128,10 +148,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
             log(f"  case {case.number}: spectra already computed, reused ({path})")
             return cached
         log(f"  case {case.number}: binning or map list changed, spectra recomputed")
-    seen = noise["seenpix"]
-    if not np.array_equal(seen, sky["seenpix"]):
-        raise ValueError("the noise and sky reconstructions have different patches")
-    mask = make_mask(seen, aposize_deg=a.aposize)
+    mask = make_mask(_spectra_patch(cfg, noise, sky), aposize_deg=a.aposize)
     binning = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin)
     fwhm = [float(np.degrees(f)) for f in sky["fwhm"]] + \
         [PLANCK[c][2] / 60 if a.planck_beam else 0.0 for c in channels]

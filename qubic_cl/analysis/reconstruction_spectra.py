@@ -36,23 +36,26 @@ class ReconstructionSpectra:
     stats: CacheStats
 
 
-def reconstruction_spectra(rec, out, aposize_deg: float = 10.0) -> ReconstructionSpectra:
+def reconstruction_spectra(rec, out, aposize_deg: float = 10.0, nlb: int = 30,
+                           lmin: float = 40.0, lmax: int = 0) -> ReconstructionSpectra:
     """The BB cross-spectra of ``rec`` (a ``mapmaking.files.ReconstructionData``),
-    written into the folder ``out``."""
+    written into the folder ``out``: bins of width ``nlb`` up to ``lmax`` (0: 2 nside),
+    those with ℓ_eff ≥ ``lmin`` kept (``analysis.nlb``, ``lmin``, ``lmax``)."""
     from .. import plots
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seen = rec.seenpix
     mask = make_mask(seen, aposize_deg=aposize_deg)
-    cs = CrossSpectra(mask, Binning(hp.npix2nside(seen.size)), rec.metadata["fwhm_deg"],
-                      cache_dir=out / "workspaces")
+    binning = Binning(hp.npix2nside(seen.size), nlb=nlb, lmin=lmin, lmax=lmax or None)
+    cs = CrossSpectra(mask, binning, rec.metadata["fwhm_deg"], cache_dir=out / "workspaces")
     result = dict(ell_eff=cs.binning.ell_eff, nus_GHz=np.array(rec.metadata["nus_GHz"]),
                   pairs=np.array(spectrum_pairs(rec.maps.shape[0])), Dl_BB=cs.compute(rec.maps))
     if rec.residuals is not None:
         result["Nl_BB"] = cs.compute(rec.residuals)
     from .. import __version__
     result["provenance"] = np.array(json.dumps(
-        {"qubic_cl_version": __version__, "aposize_deg": aposize_deg,
+        {"qubic_cl_version": __version__, "aposize_deg": aposize_deg, "nlb": nlb,
+         "lmin": lmin, "lmax": binning.lmax,
          "reconstruction": {k: rec.metadata.get(k) for k in ("config", "versions",
                                                             "estimator", "niter")}}))
     written = [io.save_npz(out / "spectra.npz", **result)]

@@ -415,9 +415,14 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None,
         sigma = local_rows(np.asarray(sigma, np.float64), rows[band], ndet)
         corrections[band] = None
         if m.bandpass_correction and (cfg.sky.dust or cfg.sky.synchrotron):
-            fg = foreground_sky(cfg, sb)
-            corr = bandpass_correction_maps(fg, sb)
-            Hj = polychromatic_acquisition(inst, pointing, cfg.nside, sb,
+            # The correction is part of the data's model (spec 4.5: the input sub-maps are
+            # corrected), so it uses the simulation's sub-bands, not nsub_out / rule_out:
+            # the corrected data are then those of the true band maps ⟨m_j^corr⟩ over the
+            # simulation's nodes, whatever the reconstruction's sub-bands.
+            sb_in = SubBands.from_config(cfg, band)
+            fg = foreground_sky(cfg, sb_in)
+            corr = bandpass_correction_maps(fg, sb_in)
+            Hj = polychromatic_acquisition(inst, pointing, cfg.nside, sb_in,
                                            per_subfrequency_maps=True, dtype=dtype)
             corrections[band] = Hj(corr)
             tod = tod - corrections[band]

@@ -9,8 +9,9 @@ Template spectra (D_ℓ = ℓ(ℓ+1)C_ℓ/2π, µK_CMB², ℓ₀ = 80):
 D_ℓ^BB = A (ℓ/ℓ₀)^α, D^EE = ee_bb · D^BB, D^TT = tt_ee · D^EE, D^TE = r_te √(D^TT D^EE).
 Dust defaults are BK18-like in BB (A_d = 4.4 µK², α_d = −0.6 at 353 GHz) with EE/BB = 2;
 TT/EE = 60 and r_TE = 0.36 follow the Planck 2018 XI high-latitude dust (TE/EE ≈ 2.8).
-Synchrotron defaults (A_s = 1.4 µK² at 23 GHz, of the order of the BK18 upper limit;
-α_s = −0.6, EE/BB = 2, TT/EE = 10, no TE) are placeholders: synchrotron is off by default.
+Synchrotron defaults (``sky.A_s`` = 2.0 µK² at 23 GHz, of the order of the BK18 upper
+limit; ``sky.alpha_s`` = −0.8, EE/BB = 2, TT/EE = 10, no TE) are placeholders: synchrotron
+is off by default.
 """
 from __future__ import annotations
 
@@ -61,7 +62,7 @@ def dust_template(nside: int, *, seed: int, A_d: float = 4.4, alpha_d: float = -
     return synfast(power_law_cls(A_d, alpha_d, lmax, ee_bb, tt_ee, r_te), nside, seed, lmax)
 
 
-def sync_template(nside: int, *, seed: int, A_s: float = 1.4, alpha_s: float = -0.6,
+def sync_template(nside: int, *, seed: int, A_s: float = 2.0, alpha_s: float = -0.8,
                   ee_bb: float = 2.0, tt_ee: float = 10.0, r_te: float = 0.0,
                   lmax: int | None = None) -> np.ndarray:
     """(3, npix) Gaussian polarized synchrotron template at 23 GHz [µK_CMB]

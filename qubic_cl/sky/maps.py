@@ -85,7 +85,8 @@ def bandpass_correction_maps(fg_submaps, subbands) -> np.ndarray:
     the mismatch): the TOD are corrected by *subtracting*
     Σ_j Δν_j 𝓗_j C_j (fg_j − ⟨fg⟩_i), i.e. H applied to these maps; equivalently the
     corrected sub-maps are m_j − (fg_j − ⟨fg⟩_i) = CMB + ⟨fg⟩_i. ``fg_submaps``
-    (nsub, 3, npix) is the foreground model at the ν_j (unsmoothed: C_j acts in H)."""
+    (nsub, 3, npix) is the foreground model at the ν_j (``sky.model.foreground_sky``:
+    smoothed at each ν_j's peak FWHM when ``sky.smoothing`` is on, like the data)."""
     _, group, _ = _nu_group(subbands)
     fg_submaps = _check_submaps("fg_submaps", fg_submaps, len(group))
     return fg_submaps - band_maps(fg_submaps, subbands)[group]

@@ -135,6 +135,35 @@ def test_paper_covariance_end_to_end(forecast, tmp_path):
     assert fit["sigma_r"] > 0 and np.isfinite(fit["sigma_r"])
 
 
+def test_mask_cut_sets_the_spectra_patch(forecast, tmp_path):
+    """``analysis.mask_cut`` (the PAPER-ERA spectra mask, spec 8.1): the spectra are
+    recomputed on coverage / max > mask_cut, a sub-patch of the map-making one; the
+    mask is zero outside it and f_sky drops. A cut below coverage_cut is refused."""
+    import copy
+    import shutil
+    cfg, _, out, _ = forecast
+    dst = tmp_path / "forecast"
+    shutil.copytree(out, dst)
+    with np.load(dst / "sky_cmb_nrec1.npz") as f:
+        coverage, seenpix = f["coverage"], f["seenpix"]
+    with np.load(dst / "case1" / "spectra.npz") as f:
+        fsky0 = float(f["fsky"])
+    cut = cfg.mapmaking.coverage_cut + 0.3
+    assert 0 < (coverage > cut).sum() < seenpix.sum()
+    c = copy.deepcopy(cfg)
+    c.analysis.mask_cut = cut
+    logs = []
+    run_forecast(c.validate(), (1,), out=dst, progress=False, log=logs.append)
+    assert any("spectra recomputed" in str(x) for x in logs)
+    with np.load(dst / "case1" / "spectra.npz") as f:
+        mask, fsky = f["mask"], float(f["fsky"])
+    assert np.all(mask[coverage <= cut] == 0) and mask.max() > 0
+    assert fsky < fsky0
+    c.analysis.mask_cut = cfg.mapmaking.coverage_cut / 2
+    with pytest.raises(ConfigError, match="analysis.mask_cut"):
+        c.validate()
+
+
 def test_other_configuration_refused(forecast):
     cfg, _, out, _ = forecast
     other = tiny(out.parent.parent)
@@ -179,6 +208,13 @@ def test_cases_and_priors():
     p1, p2 = parameter_config(cfg, CASES[1]), parameter_config(cfg, CASES[2])
     assert p1["A_d"] == 0.0 and p1["r"]["free"]
     assert p2["A_d"]["init"] == cfg.sky.A_d and p2["beta_d"] == cfg.sky.beta_d
+    # spec 8.4 boxes: r in [-1, 1], A_d in [0, 10], alpha_d in [-10, 10]
+    assert (p2["r"]["min"], p2["r"]["max"]) == (-1.0, 1.0)
+    assert (p2["A_d"]["min"], p2["A_d"]["max"]) == (0.0, 10.0)
+    assert (p2["alpha_d"]["min"], p2["alpha_d"]["max"]) == (-10.0, 10.0)
+    bright = small_config()
+    bright.sky.A_d = 8.0                    # a truth near the edge widens the box
+    assert parameter_config(bright, CASES[2])["A_d"]["max"] == 16.0
 
 
 def test_cli_fit_and_init(tmp_path, capsys, forecast):

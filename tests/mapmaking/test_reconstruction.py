@@ -91,6 +91,28 @@ def test_bandpass_correction_removes_the_mismatch():
     assert biases[True] * 10 <= biases[False], biases
 
 
+def test_bandpass_correction_uses_the_data_model():
+    """nsub_out ≠ nsub: the corrected TOD are the simulation's operator applied to the
+    true band maps (spec 4.5: the input sub-maps are corrected, m_j − (fg_j − ⟨fg⟩_i)),
+    not a correction built on the reconstruction's sub-bands (a dust bias of ~1 % of
+    the band mean at 220 GHz before)."""
+    from qubic_cl.instrument.bands import SubBands
+    from qubic_cl.instrument.instrument import QubicInstrument
+    from qubic_cl.mapmaking.pipeline import build_system
+    from qubic_cl.operators.acquisition import polychromatic_acquisition
+    cfg = config((220,), 1, nsub=6, ndet=40, nsamp=80, nsub_out=2)
+    cfg.sky.cmb = False
+    sim = run_simulation(cfg, progress=False, log=lambda *a: None)
+    r = sim.bands[220]
+    S = build_system(cfg, sim.pointing, {220: (r.tod, r.sigma)}, {220: r.true_maps})
+    H_in = polychromatic_acquisition(QubicInstrument.from_config(cfg, 220), sim.pointing,
+                                     cfg.nside, SubBands.from_config(cfg, 220), dtype=np.float64)
+    expected = H_in(r.true_maps[0])             # nrec 1: the one band map (3, npix)
+    corrected = S.problem.blocks[0].tod
+    assert np.abs(corrected - expected).max() < 1e-10 * np.abs(expected).max()
+    assert np.abs(r.tod - corrected).max() > 1e-3 * np.abs(expected).max()
+
+
 def test_appendix_b_effective_frequency():
     """Data from smoothed sub-maps, no convolution in the operator: the dust-only map
     reconstructed at the effective frequency has the MBB amplitude of that frequency
