@@ -366,6 +366,20 @@ def _invert_full(full, rcond, chunk: int = 8192):
     return out.reshape(shape), rank.reshape(shape[:-2])
 
 
+def _summed_blocks(blocks):
+    """``blocks`` itself, or the sum of a list / tuple of equal-shape arrays (the blocks
+    of several bands or ranks), float64."""
+    if not isinstance(blocks, (list, tuple)):
+        return blocks
+    if not blocks:
+        raise ValueError("blocks: empty sequence")
+    arrs = [np.asarray(b, np.float64) for b in blocks]
+    if any(a.shape != arrs[0].shape for a in arrs):
+        raise ValueError("blocks: all arrays of the sequence must have one shape "
+                         f"(got {[a.shape for a in arrs]})")
+    return np.sum(arrs, axis=0)
+
+
 def _input(x, shape):
     """(x as float64 of ``shape``, whether x was given flat); ValueError on a bad size."""
     a = np.asarray(x, np.float64)
@@ -413,14 +427,7 @@ class BlockPreconditioner(_Symmetric):
     """
 
     def __init__(self, blocks, pixels, rcond: float = 1e-6, stokes_axis: int = -1):
-        if isinstance(blocks, (list, tuple)):
-            if not blocks:
-                raise ValueError("blocks: empty sequence")
-            arrs = [np.asarray(b, np.float64) for b in blocks]
-            if any(a.shape != arrs[0].shape for a in arrs):
-                raise ValueError("blocks: all arrays of the sequence must have one shape "
-                                 f"(got {[a.shape for a in arrs]})")
-            blocks = np.sum(arrs, axis=0)
+        blocks = _summed_blocks(blocks)
         b = np.asarray(blocks, np.float64)
         if b.ndim == 2:
             b = b[None]
@@ -505,14 +512,7 @@ class CoupledBlockPreconditioner(_Symmetric):
         if nmap < 1:
             raise ValueError(f"nmap: must be >= 1 (got {nmap})")
         nent = coupled_entries(nmap)
-        if isinstance(blocks, (list, tuple)):
-            if not blocks:
-                raise ValueError("blocks: empty sequence")
-            arrs = [np.asarray(b, np.float64) for b in blocks]
-            if any(a.shape != arrs[0].shape for a in arrs):
-                raise ValueError("blocks: all arrays of the sequence must have one shape "
-                                 f"(got {[a.shape for a in arrs]})")
-            blocks = np.sum(arrs, axis=0)
+        blocks = _summed_blocks(blocks)
         pix = _check_pixels(pixels, np.iinfo(np.int64).max)
         b = np.asarray(blocks, np.float64)
         if b.shape != (pix.size, nent):
