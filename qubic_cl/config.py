@@ -17,12 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-#: bolometer time constant [s] (spec 1.4). R_τ (spec 3.1: y_i = w y_(i-1) + (1 - w) x_i,
-#: w = exp(-period / τ)) is not applied: sampling periods below MIN_PERIOD are refused,
-#: where w > exp(-16) = 1.1e-7 would make it differ from the identity.
-TAU_BOLOMETER = 0.01
-MIN_PERIOD = 0.16
-
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
            "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "SimulationConfig",
            "STRATEGIES", "ESTIMATORS", "apply_overrides"]
@@ -117,10 +111,7 @@ class PointingConfig:
                  self.hwp_stepsize)
         _require(isinstance(self.nhwp_angles, int) and self.nhwp_angles >= 1,
                  f"{p}.nhwp_angles", "must be an integer >= 1", self.nhwp_angles)
-        _require(self.period >= MIN_PERIOD, f"{p}.period",
-                 f"must be >= {MIN_PERIOD} s: the bolometer time constant τ = {TAU_BOLOMETER} s "
-                 "(spec 1.4, R_τ of 3.1) is not modelled, which is exact to "
-                 "w = exp(-period/τ) <= 1.1e-7 only for period >= 16 τ", self.period)
+        _require(self.period > 0, f"{p}.period", "must be > 0 s", self.period)
         for name in ("duration", "angspeed", "angspeed_psi"):
             _require(getattr(self, name) > 0, f"{p}.{name}", "must be > 0", getattr(self, name))
         _require(self.maxpsi >= 0, f"{p}.maxpsi", "must be >= 0 deg", self.maxpsi)

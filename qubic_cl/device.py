@@ -29,7 +29,8 @@ VECTOR_WIDTH = {np.dtype(np.float32): 16, np.dtype(np.float64): 8}
 #: passed as -DQCL_NB
 VECTORS_PER_ITEM = 8
 
-_KERNEL_FILES = ("common.cl", "healpix.cl", "projection.cl", "noise.cl", "preconditioner.cl")
+_KERNEL_FILES = ("common.cl", "healpix.cl", "projection.cl", "noise.cl", "preconditioner.cl",
+                 "bolometer.cl")
 
 _INSTALL_HINT = (
     "qubic_cl needs an OpenCL platform. On Debian/Ubuntu install the CPU implementation "

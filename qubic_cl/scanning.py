@@ -355,14 +355,8 @@ def pointing_from_config(cfg) -> Pointing:
                                  angspeed_psi=p.angspeed_psi, maxpsi=p.maxpsi,
                                  hwp_stepsize=p.hwp_stepsize, random_hwp=p.random_hwp,
                                  seed=p.seed, **common)
-    from .config import MIN_PERIOD, TAU_BOLOMETER
     from .pointing_io import load_pointing
-    pointing = load_pointing(p.file)
-    if pointing.period < MIN_PERIOD:
-        raise ValueError(f"pointing.file: {p.file} has a sampling period of "
-                         f"{pointing.period} s; it must be >= {MIN_PERIOD} s (the bolometer "
-                         f"time constant τ = {TAU_BOLOMETER} s is not modelled)")
-    return pointing
+    return load_pointing(p.file)
 
 
 def nsamp_from_config(cfg) -> int:

@@ -84,7 +84,6 @@ CLI_CASES = [
      []),
     ("npointings", ["simulate", "--set", "pointing.npointings=0"], "pointing.npointings", []),
     ("period", ["simulate", "--set", "pointing.period=0"], "pointing.period", []),
-    ("period-tau", ["simulate", "--set", "pointing.period=0.05"], "time constant", []),
     ("mask-cut", ["simulate", "--set", "analysis.mask_cut=0.1"], "analysis.mask_cut", []),
     ("nep", ["simulate", "--set", "noise.detector_nep=-1.0"], "noise.detector_nep", []),
     ("fknee-type", ["simulate", "--set", "noise.fknee=high"], "noise.fknee", []),

@@ -117,18 +117,3 @@ def test_load_inconsistent_or_foreign(tmp_path):
     with pytest.raises(ValueError, match="text.h5"):
         load_pointing(text)
 
-
-def test_file_with_a_short_period_refused(tmp_path):
-    """A pointing file sampled faster than 16 τ (τ = 0.01 s, spec 1.4) is refused by
-    pointing_from_config, since the bolometer response R_τ is not modelled."""
-    from qubic_cl.config import SimulationConfig
-    from qubic_cl.scanning import pointing_from_config
-    cfg = SimulationConfig()
-    cfg.pointing.strategy = "file"
-    cfg.pointing.file = str(save_pointing(tmp_path / "fast.h5",
-                                          Pointing.random(10, seed=1, period=0.05)))
-    with pytest.raises(ValueError, match="pointing.file.*time constant"):
-        pointing_from_config(cfg.validate())
-    cfg.pointing.file = str(save_pointing(tmp_path / "slow.h5",
-                                          Pointing.random(10, seed=1, period=0.2)))
-    assert pointing_from_config(cfg.validate()).period == 0.2

@@ -17,6 +17,7 @@ from .. import constants as C
 from ..device import get_device, real_dtype, samples_per_item
 from ..instrument import beams
 from ..instrument.bands import SubBands
+from ..instrument.bolometer import rtau_weight
 from ..instrument.instrument import QubicInstrument, check_nside
 from ..pointing import Pointing
 from .core import Operator
@@ -92,6 +93,8 @@ class Acquisition(Operator):
         #: dtype of the Hᵀ map accumulators (float64 when the device has it)
         self.acc_dtype = self.device.acc_dtype(self.dtype)
         self.grouping = bool(grouping)
+        #: w of the bolometer response R_τ for this sampling period (0: R_τ = identity)
+        self.rtau_w = rtau_weight(pointing.period)
         self._prepare()
 
     # --- host-side, time-independent preparation ------------------------------------
@@ -251,15 +254,36 @@ class Acquisition(Operator):
         k = dev.kernel(self.dtype, self._name("project_forward"))
         with dev.timed("kernels"):
             k(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data, tod_dev.data)
+            self._rtau("rtau_forward", tod_dev, tod_dev, self.ndet)
         return tod_dev
 
     def transpose_device(self, tod_dev):
         """tod_dev: device TOD (ndet, nsamp_pad), zero in the padding → device maps
         (nmap, npix_acc, 4) (I, Q, U, unused) of the RING pixels
         [pix0, pix0 + npix_acc) (the only ones the peaks reach), in the accumulator dtype
-        (float64 when the device supports it)."""
+        (float64 when the device supports it). ``tod_dev`` is not modified."""
         with self.device.timed("kernels"):
-            return self._transpose_launch(tod_dev)
+            return self._transpose_launch(self._rtau_t(tod_dev, self.ndet))
+
+    def _rtau(self, name, x_dev, y_dev, nrow):
+        """R_τ (``rtau_forward``) or R_τᵀ (``rtau_transpose``) of the nrow padded rows of
+        x_dev into y_dev (instrument.bolometer; nothing when R_τ is the identity)."""
+        if self.rtau_w:
+            dev = self.device
+            dev.kernel(self.dtype, name)(dev.queue, (nrow,), None, x_dev.data, y_dev.data,
+                                         self.dtype.type(self.rtau_w), np.int32(self.nsamp),
+                                         np.int32(self.nsamp_pad))
+
+    def _rtau_t(self, tod_dev, nrow):
+        """R_τᵀ of a device TOD into a scratch array (the input is left as it is), or the
+        TOD itself when R_τ is the identity."""
+        if not self.rtau_w:
+            return tod_dev
+        out = getattr(self, "_rtau_scratch", None)
+        if out is None or out.shape != tod_dev.shape:
+            out = self._rtau_scratch = self.device.empty(tod_dev.shape, self.dtype)
+        self._rtau("rtau_transpose", tod_dev, out, nrow)
+        return out
 
     def _transpose_launch(self, tod_dev):
         dev = self.device
@@ -381,23 +405,24 @@ class Acquisition(Operator):
         # k = 1: the batched layouts are the single ones; the single kernel keeps its
         # sums in registers (the batched one accumulates in the output rows, or the
         # grouped one in __local memory, in passes of local_columns() columns)
-        if k == 1:
-            kern = dev.kernel(self.dtype, self._name("project_forward"))
-            with dev.timed("kernels"):
+        with dev.timed("kernels"):
+            if k == 1:
+                kern = dev.kernel(self.dtype, self._name("project_forward"))
                 kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
                      tod_dev.data)
-            return tod_dev
-        kern = dev.kernel(self.dtype, self._name("project_forward_batch"))
-        with dev.timed("kernels"):
-            if not self.grouped:
+            elif not self.grouped:
+                kern = dev.kernel(self.dtype, self._name("project_forward_batch"))
                 kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
                      tod_dev.data, np.int32(k))
-                return tod_dev
-            kl = self.local_columns()
-            for c0 in range(0, k, kl):
-                kp = min(kl, k - c0)
-                kern(dev.queue, (self.nitems,), (1,), *self._args(), maps_dev.data,
-                     tod_dev.data, np.int32(k), np.int32(c0), np.int32(kp), self._scratch(kp))
+            else:
+                kern = dev.kernel(self.dtype, self._name("project_forward_batch"))
+                kl = self.local_columns()
+                for c0 in range(0, k, kl):
+                    kp = min(kl, k - c0)
+                    kern(dev.queue, (self.nitems,), (1,), *self._args(), maps_dev.data,
+                         tod_dev.data, np.int32(k), np.int32(c0), np.int32(kp),
+                         self._scratch(kp))
+            self._rtau("rtau_forward", tod_dev, tod_dev, k * self.ndet)
         return tod_dev
 
     def partial_width(self) -> int:
@@ -434,7 +459,8 @@ class Acquisition(Operator):
         k = self._check_k(k)
         self._check_device("tod_dev", tod_dev, (k, self.ndet, self.nsamp_pad), self.dtype)
         with self.device.timed("kernels"):
-            return self._transpose_batch_launch(tod_dev, k, max_partial_bytes)
+            return self._transpose_batch_launch(self._rtau_t(tod_dev, k * self.ndet), k,
+                                                max_partial_bytes)
 
     def _transpose_batch_launch(self, tod_dev, k, max_partial_bytes):
         dev = self.device

@@ -4,7 +4,9 @@ It follows the reference's stored-matrix formulation (spec 3.2) literally and in
 peaks as unit vectors from (θ, φ), e_g = R_tᵀ e_f, healpy ``vec2pix``, the sky φ-vector
 rotated into the instrument frame u = R_t ê_φ^g, a = ê_θ^f·u, b = −ê_φ^f·u, the 3×3 block
 (r11, r22, r32), then the HWP rotation by 4θ and the polarizer ½(I' + Q'). It builds the
-explicit sparse matrix, so it also serves as the stored-matrix baseline of the benchmarks.
+explicit sparse matrix (the pointing part, without the bolometer response R_τ, which
+``reference_forward`` / ``reference_transpose`` apply), so it also serves as the
+stored-matrix baseline of the benchmarks.
 Memory grows as ndet × nsamp × npeaks: use it on small problems only.
 """
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import healpy as hp
 import numpy as np
 import scipy.sparse as sp
+
+from ..instrument.bolometer import rtau, rtau_transpose
 
 __all__ = ["reference_matrix", "reference_forward", "reference_transpose"]
 
@@ -77,10 +81,13 @@ def reference_matrix(acq, interleaved: bool = False) -> sp.csr_matrix:
 
 
 def reference_forward(acq, maps) -> np.ndarray:
-    """(ndet, nsamp) TOD of the twin for maps of ``acq.shapein``."""
-    return (reference_matrix(acq) @ np.asarray(maps, float).ravel()).reshape(acq.shapeout)
+    """(ndet, nsamp) TOD of the twin for maps of ``acq.shapein``: the matrix, then the
+    bolometer response R_τ (``acq.rtau_w``; the identity at the usual 1 s sampling)."""
+    tod = (reference_matrix(acq) @ np.asarray(maps, float).ravel()).reshape(acq.shapeout)
+    return rtau(tod, acq.rtau_w)
 
 
 def reference_transpose(acq, tod) -> np.ndarray:
-    """Maps of ``acq.shapein`` = twin Hᵀ applied to a (ndet, nsamp) TOD."""
-    return (reference_matrix(acq).T @ np.asarray(tod, float).ravel()).reshape(acq.shapein)
+    """Maps of ``acq.shapein`` = twin Hᵀ applied to a (ndet, nsamp) TOD (R_τᵀ first)."""
+    tod = rtau_transpose(np.asarray(tod, float), acq.rtau_w)
+    return (reference_matrix(acq).T @ tod.ravel()).reshape(acq.shapein)
