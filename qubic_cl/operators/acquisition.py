@@ -29,7 +29,9 @@ TRANSPOSE_MODES = ("deterministic", "atomic")
 
 
 class Acquisition(Operator):
-    """H = Σ_j 𝓗_{ν_j}: sky maps → TOD of one focal plane (spec 3.1-3.2, 4.3).
+    """H = R_τ Σ_j 𝓗_{ν_j}: sky maps → TOD of one focal plane (spec 3.1-3.2, 4.3), R_τ the
+    bolometer time response of the sampling period (``instrument.bolometer``; the
+    identity, and skipped, at the usual 1 s: ``rtau_w`` = 0).
 
     Parameters
     ----------
