@@ -18,7 +18,8 @@ echo "== device"
 echo "== kernel parity, adjointness, determinism (single and batched)"
 timeout 150 "$PY" -m pytest -q -p no:cacheprovider tests/operators/test_acquisition.py \
     tests/operators/test_healpix_kernel.py tests/operators/test_invn.py \
-    tests/operators/test_batch.py tests/mapmaking/test_preconditioner.py
+    tests/operators/test_batch.py tests/operators/test_bolometer.py \
+    tests/mapmaking/test_preconditioner.py
 echo "== operator benchmark (1 000 samples)"
 timeout 90 "$PY" benchmarks/operator.py --quick
 echo "== batched operator benchmark"
