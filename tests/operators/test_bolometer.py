@@ -48,6 +48,8 @@ def test_weight():
 
 
 def _acq(period, dtype=np.float64):
+    """150 GHz, 12 detectors × 64 random pointings sampled every ``period`` [s], nside 16,
+    one sub-frequency (at 0.02 s, w = e⁻² = 0.135)."""
     from qubic_cl.config import SimulationConfig
     cfg = SimulationConfig(nside=16)
     cfg.instrument.ndet = 12
