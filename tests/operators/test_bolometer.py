@@ -36,7 +36,7 @@ def test_twin_is_the_recursion_and_its_transpose():
     x = rng.normal(size=(3, n))
     assert np.allclose(rtau(x, w), x @ R.T, rtol=0, atol=1e-14)
     assert np.allclose(rtau_transpose(x, w), x @ R, rtol=0, atol=1e-14)
-    assert np.allclose(R.sum(axis=1), 1.0)                  # a constant passes unchanged
+    assert np.allclose(rtau(np.full((2, n), 3.0), w), 3.0)  # a constant passes unchanged
 
 
 def test_weight():
