@@ -279,13 +279,14 @@ class InverseCovariance:
             # product per call (per-call triangular solves are ~1000x slower threaded)
             self._w = scipy.linalg.solve_triangular(L, np.eye(len(L)), lower=True).T
             self.rank, self.negative = self.n, 0
-            self._matrix = None
+            self._matrix = self._sym = None
             return
         if c.ndim != 2 or c.shape[0] != c.shape[1]:
             raise ValueError(f"covariance: need a square matrix (got shape {c.shape})")
         if not np.all(np.isfinite(c)):
             raise ValueError("covariance: non-finite entries")
         self._matrix = np.linalg.pinv(c)                 # the reference: default rcond
+        self._sym = None
         s = np.linalg.svd(c, compute_uv=False)
         cut = PINV_RCOND * (s[0] if s.size else 0.0)
         self.rank = int(np.sum(s > cut)) if s.size and s[0] > 0 else 0
@@ -310,13 +311,20 @@ class InverseCovariance:
 
     def form(self, a, b=None) -> np.ndarray:
         """a C⁻¹ bᵀ for a (k, n) and b (m, n) (default a) → (k, m), e.g. the Fisher matrix
-        of the model derivatives a = b = ∂m/∂θ."""
+        of the model derivatives a = b = ∂m/∂θ. For pinv, with the symmetric part
+        (C⁺ + C⁺ᵀ)/2, and a C⁺ aᵀ exactly symmetric."""
         a = np.atleast_2d(np.asarray(a, float))
         b = a if b is None else np.atleast_2d(np.asarray(b, float))
         if self.method == "cholesky":
             za = a @ self._w
             return za @ (za if b is a else b @ self._w).T
-        return a @ self._matrix @ b.T
+        # the symmetric part of C⁺: the bilinear form of the χ² (which sees only that
+        # part). pinv of an ill-conditioned C is symmetric only to rounding, and J C⁺ Jᵀ
+        # then was not: 1.6 % between F_ab and F_ba for case 4 at full scale.
+        if self._sym is None:
+            self._sym = 0.5 * (self._matrix + self._matrix.T)
+        f = a @ self._sym @ b.T
+        return 0.5 * (f + f.T) if b is a else f
 
 
 def as_inverse(cov) -> InverseCovariance:

@@ -135,6 +135,31 @@ def test_paper_chi2_and_fisher_use_pinv(model, deficient):
     assert icov.chi2(kept) == pytest.approx(1 / w[-1], rel=1e-10)
 
 
+def test_paper_fisher_is_symmetric_for_an_ill_conditioned_covariance(model, tmp_path):
+    """An indefinite C whose eigenvalues span 14 decades (as the paper recipe's with 576
+    elements and 100 realisations: case 4 at full scale): pinv keeps directions near its
+    cutoff, where it is symmetric only to 1e-3, and Jᵀ C⁺ J is then not symmetric to
+    1e-8. The Fisher matrix and its inverse must still be exactly symmetric — the χ² sees
+    only the symmetric part of C⁺ — so that the forecast's triangle plot accepts them
+    (case 4 at full scale failed there before)."""
+    rng = np.random.default_rng(1)
+    V, _ = np.linalg.qr(rng.standard_normal((N, N)))
+    w = np.logspace(0, -14.5, N) * np.where(np.arange(N) % 7 == 3, -1, 1)
+    C = (V * w) @ V.T
+    icov = InverseCovariance(0.5 * (C + C.T), "pinv")
+    assert icov.rank == N and icov.negative == 9
+    fis = fisher(model, CFG, icov)
+    J, P = fis.derivatives, icov.matrix
+    assert not np.allclose(J @ P @ J.T, (J @ P @ J.T).T, rtol=1e-8, atol=0)   # the case
+    np.testing.assert_array_equal(fis.matrix, fis.matrix.T)
+    np.testing.assert_array_equal(fis.covariance, fis.covariance.T)
+    np.testing.assert_allclose(fis.matrix, J @ (0.5 * (P + P.T)) @ J.T, rtol=1e-12)
+    from qubic_cl.plots import plot_triangle
+    samples = rng.multivariate_normal(fis.fiducial, fis.covariance, size=500)
+    plot_triangle(tmp_path / "t.png", samples, list(fis.names), fisher_cov=fis.covariance)
+    assert (tmp_path / "t.png").stat().st_size > 0
+
+
 def test_paper_noise_drops_out_of_a_rank_deficient_fisher(model, deficient):
     """For PSD N, S whose ranges meet only in 0 (rank 19 + 10 < 60) and J in range(S),
     Jᵀ (N + S)⁺ J = Jᵀ S⁺ J: the only split of J into range(N) + range(S) is 0 + J. With
