@@ -92,7 +92,8 @@ def chi2_warnings(chi2: float, ndata: int, nfree: int,
     """Warning when χ² (at the best fit) is far from ndof = ndata − nfree.
 
     Warns when |χ² − ndof| > ``nsigma`` √(2 ndof) (the χ² distribution's mean ndof and
-    variance 2 ndof), or when ndof ≤ 0 (no test possible) or χ² is not finite.
+    variance 2 ndof), or when ndof ≤ 0 (no test possible) or χ² is not finite; a χ² < 0
+    is said to come from an indefinite inverse covariance.
     """
     ndof = int(ndata) - int(nfree)
     if ndof <= 0:
@@ -102,8 +103,14 @@ def chi2_warnings(chi2: float, ndata: int, nfree: int,
     tol = nsigma * math.sqrt(2 * ndof)
     if abs(chi2 - ndof) <= tol:
         return []
-    why = ("the model misses the data or the covariance is underestimated" if chi2 > ndof
-           else "the covariance is overestimated")
+    if chi2 < 0:
+        why = ("a negative χ² needs an indefinite inverse covariance (negative eigenvalues, "
+               "e.g. the 'paper' recipe with too few realisations): the fit is not "
+               "meaningful")
+    elif chi2 > ndof:
+        why = "the model misses the data or the covariance is underestimated"
+    else:
+        why = "the covariance is overestimated"
     return [f"χ² = {chi2:.4g} at the best fit for ndof = {ndof} (χ²/ndof = {chi2 / ndof:.3g}),"
             f" {abs(chi2 - ndof) / math.sqrt(2 * ndof):.1f} σ from ndof (tolerance "
             f"{nsigma:g} √(2 ndof) = {tol:.3g}): {why}"]

@@ -85,7 +85,8 @@ def fisher(model: SkyModel, params, cov, fiducial=None, steps=None,
         raise ValueError(f"singular Fisher matrix: parameters {ps.free_names} are "
                          f"degenerate at the fiducial (e.g. A_d = 0 with α_d free)") from None
     Finv = 0.5 * (Finv + Finv.T)                 # F is symmetric; inv() only to rounding
-    sig = np.sqrt(np.diag(Finv))
+    with np.errstate(invalid="ignore"):          # a negative variance: refused below
+        sig = np.sqrt(np.diag(Finv))
     if not np.all(np.isfinite(sig)):
         raise ValueError("Fisher matrix not positive definite (degenerate parameters)")
     return FisherResult(ps.free_names, theta0, F, Finv, sig, deriv)

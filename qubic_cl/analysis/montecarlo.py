@@ -107,7 +107,8 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     if todo and ngroups > 1:
         log(f"  {ngroups} groups of {comm.size // ngroups} MPI ranks share the realisations")
     if todo and kb > 1:
-        log(f"  {kb} realisations solved together (mapmaking.batch = {cfg.mapmaking.batch})")
+        log(f"  {min(kb, len(todo))} realisations solved together (mapmaking.batch = "
+            f"{cfg.mapmaking.batch}" + (f"; up to {kb}" if kb > len(todo) else "") + ")")
     nvec = cfg.mapmaking.deflation
     recycle = None
     if todo and nvec and ngroups > 1:

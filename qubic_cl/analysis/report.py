@@ -72,7 +72,15 @@ def write_report(cfg, out) -> Path:
         lines += [f"Ordering of σ(r) (smallest first): "
                   f"{' < '.join(f'case {c}' for c in ordering)}; the paper's: "
                   f"{' < '.join(f'case {c}' for c in PAPER_ORDER)} — "
-                  f"{'reproduced' if same else 'NOT reproduced'}.", ""]
+                  f"{'reproduced' if same else 'NOT reproduced'}."]
+        bounded = [c for c, f in fits.items()
+                   if any("prior edge" in x or "negative χ²" in x
+                          for x in f.get("warnings") or [])]
+        if bounded:
+            lines.append(f"Cases {', '.join(map(str, bounded))} have a posterior bounded by "
+                         "the prior or a negative χ² (see the warnings): their MCMC σ(r) "
+                         "says nothing about the data, and neither does this ordering.")
+        lines.append("")
     lines += ["Per case: `case<N>/fit.json` (posterior summary, Fisher σ, diagnostics), "
               "`chain.npz`, `triangle.png` (posterior with Fisher ellipses), `spectra.png` "
               "(debiased data, 1σ errors and the fiducial model), `spectra.npz` (spectra of "

@@ -76,6 +76,13 @@ def test_chi2_far_from_ndof_warns():
     assert "ndof = 200" in w and "overestimated" in w
 
 
+def test_negative_chi2_is_blamed_on_an_indefinite_inverse():
+    """χ² = rᵀ C⁻¹ r < 0 is impossible for a positive-definite C: the 'paper' recipe's
+    pinv of an indefinite covariance (case 3 at full scale: χ² = −5.8e20)."""
+    (w,) = chi2_warnings(-5.8e20, ndata=336, nfree=3)
+    assert "negative χ²" in w and "indefinite" in w and "overestimated" not in w
+
+
 def test_chi2_compatible_with_ndof_is_quiet():
     assert chi2_warnings(31.0, ndata=33, nfree=3) == []
     # a χ²(30) draw is within 5 √60 of 30 with probability ≈ 1
