@@ -286,7 +286,10 @@ class InverseCovariance:
         if not np.all(np.isfinite(c)):
             raise ValueError("covariance: non-finite entries")
         self._matrix = np.linalg.pinv(c)                 # the reference: default rcond
-        self._sym = None
+        # its symmetric part, the bilinear form of the χ² (which sees only that part):
+        # pinv of an ill-conditioned C is symmetric only to rounding, and J C⁺ Jᵀ then
+        # was not (1.6 % between F_ab and F_ba for case 4 at full scale)
+        self._sym = 0.5 * (self._matrix + self._matrix.T)
         s = np.linalg.svd(c, compute_uv=False)
         cut = PINV_RCOND * (s[0] if s.size else 0.0)
         self.rank = int(np.sum(s > cut)) if s.size and s[0] > 0 else 0
@@ -318,11 +321,6 @@ class InverseCovariance:
         if self.method == "cholesky":
             za = a @ self._w
             return za @ (za if b is a else b @ self._w).T
-        # the symmetric part of C⁺: the bilinear form of the χ² (which sees only that
-        # part). pinv of an ill-conditioned C is symmetric only to rounding, and J C⁺ Jᵀ
-        # then was not: 1.6 % between F_ab and F_ba for case 4 at full scale.
-        if self._sym is None:
-            self._sym = 0.5 * (self._matrix + self._matrix.T)
         f = a @ self._sym @ b.T
         return 0.5 * (f + f.T) if b is a else f
 
