@@ -15,8 +15,12 @@ every tolerance and k, and for k > 1 each ``mapmaking.batch_solver`` of ``--solv
 (block: one block PCG; independent: k PCGs in lockstep). Columns: s/real (wall time of
 simulation + set-up + PCG, divided by k), the split sim / setup / pcg per realisation,
 iterations (largest of the batch),
-speed-up over the baseline row, peak RSS of the row's process. ``--json FILE`` keeps the
-rows measured so far: a killed benchmark resumes where it stopped.
+speed-up over the baseline row, peak RSS of the row's process, and the machine's speed
+when the row ran (``_util.machine_probe``: rows whose probes differ by more than 25 % are
+flagged, since they were measured on machines of different speed). ``--json FILE`` keeps
+the rows measured so far: a killed benchmark resumes where it stopped, in another session
+too when the file is kept (``validation/results/montecarlo_full.json`` holds the
+full-scale rows).
 """
 from __future__ import annotations
 
@@ -27,6 +31,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _util import machine_probe
 
 
 def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="coupled",
@@ -41,6 +47,7 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
     cfg.mapmaking.mc_tol, cfg.mapmaking.maxiter = tol, 2000
     cfg.mapmaking.preconditioner, cfg.mapmaking.batch_solver = preconditioner, solver
     cfgs = [noise_config(cfg.validate(), i) for i in range(k)]
+    probe = machine_probe()
     t = time.perf_counter()
     sims = [run_simulation(c, progress=False, log=lambda *a: None) for c in cfgs]
     t_sim = time.perf_counter() - t
@@ -60,7 +67,8 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
             "setup": (t_rec - pcg) / k, "pcg": pcg / k, "total": (t_sim + t_rec) / k,
             "iterations": max(r.niter for r in recs),
             "converged": all(r.converged for r in recs),
-            "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+            "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+            "probe_mps": probe}
 
 
 def _run_row(args, nrec, k, tol, preconditioner, solver):
@@ -100,7 +108,8 @@ def main():
           f"pointings, nside {args.nside}, nsub 8, {args.precision}, generic estimator\n")
     head = (f"{'nrec':>4} {'precond':>8} {'solver':>11} {'tol':>7} {'k':>3} {'s/real':>8} "
             f"{'sim':>6} "
-            f"{'setup':>6} {'pcg':>7} {'iters':>5} {'speed-up':>8} {'RSS GiB':>8}")
+            f"{'setup':>6} {'pcg':>7} {'iters':>5} {'speed-up':>8} {'RSS GiB':>8} "
+            f"{'probe':>6}")
     print(head + "\n" + "-" * len(head), flush=True)
     done = {}
     if args.json and Path(args.json).is_file():
@@ -127,10 +136,34 @@ def main():
             base = r["total"] if base is None else base
             print(f"{nrec:>4} {precond:>8} {solver:>11} {tol:>7.0e} {k:>3} {r['total']:>8.2f} "
                   f"{r['sim']:>6.2f} {r['setup']:>6.2f} {r['pcg']:>7.2f} "
-                  f"{r['iterations']:>5} {base / r['total']:>8.2f} {r['rss_gib']:>8.2f}",
-                  flush=True)
+                  f"{r['iterations']:>5} {base / r['total']:>8.2f} {r['rss_gib']:>8.2f} "
+                  f"{_probe(r):>6}", flush=True)
     print(f"\n(speed-up: s/real of the first row of the same nrec, today's single solve, "
-          f"over this row's; {time.perf_counter() - t0:.0f} s in all)")
+          f"over this row's; probe: M/s of a fixed scipy CSR product when the row was "
+          f"measured, '-' in rows of earlier versions; {time.perf_counter() - t0:.0f} s in "
+          f"all)")
+    odd = _mismatched_probes(list(done.values()))
+    if odd:
+        print(f"WARNING: {len(odd)} row(s) measured on a machine more than 25 % slower or "
+              f"faster than the median probe: their s/real and speed-ups are not "
+              f"comparable with the other rows' (nrec, k, tol: "
+              + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in odd) + ")")
+
+
+def _probe(r) -> str:
+    return "-" if r.get("probe_mps") is None else f"{r['probe_mps']:.0f}"
+
+
+def _mismatched_probes(rows, tolerance: float = 0.25) -> list:
+    """The rows whose machine probe is off the median probe by more than ``tolerance``
+    (relative); rows without a probe are not judged."""
+    import statistics
+    probes = [r["probe_mps"] for r in rows if r.get("probe_mps")]
+    if len(probes) < 2:
+        return []
+    med = statistics.median(probes)
+    return [r for r in rows if r.get("probe_mps") and
+            abs(r["probe_mps"] / med - 1) > tolerance]
 
 
 if __name__ == "__main__":

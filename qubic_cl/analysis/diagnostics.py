@@ -1,10 +1,12 @@
 """Sanity checks of a fitted posterior: pure functions of the chain, χ² and autocorrelation
-times, each returning a list of human-readable warnings (empty when all is well).
+times, each returning a list of human-readable warnings (empty when all is well);
+:func:`prior_edges` gives the prior-edge findings as records as well.
 
-Used by ``forecast._fit_case`` (``fit.json`` key ``"warnings"``, the log and ``report.md``).
+Used by ``forecast._fit_case`` (``fit.json`` keys ``"warnings"`` and, machine-readable,
+``"prior_edges"`` and ``"chi2_negative"``; the log and ``report.md``).
 The rules and their thresholds:
 
-* **Prior edge** (:func:`prior_edge_warnings`), parameters with a uniform prior
+* **Prior edge** (:func:`prior_edges`, :func:`prior_edge_warnings`), parameters with a uniform prior
   [min, max] only: warn when more than 2.5 % of the posterior mass lies within a margin
   δ of an edge, i.e. the 2.5 % quantile is below min + δ or the 97.5 % quantile above
   max − δ, with δ = min(2 % of max − min, 0.1 σ_post). The cap at a tenth of the
@@ -31,7 +33,8 @@ import math
 import numpy as np
 
 __all__ = ["CHI2_NSIGMA", "EDGE_MARGIN", "EDGE_QUANTILE", "MIN_STEPS_OVER_TAU", "best_sample",
-           "chain_length_warnings", "chi2_warnings", "prior_edge_warnings", "steps_over_tau"]
+           "chain_length_warnings", "chi2_warnings", "prior_edge_warnings", "prior_edges",
+           "steps_over_tau"]
 
 #: posterior mass beyond which an edge is "noticeably" populated (the 2.5 / 97.5 % quantiles)
 EDGE_QUANTILE = 0.025
@@ -43,18 +46,20 @@ CHI2_NSIGMA = 5.0
 MIN_STEPS_OVER_TAU = 50.0
 
 
-def prior_edge_warnings(flat_chain, names, lo, hi, uniform=None,
-                        quantile: float = EDGE_QUANTILE, margin: float = EDGE_MARGIN,
-                        sigma_cap: float = 0.1) -> list[str]:
-    """Warnings for posteriors piled up against a uniform prior's edge.
+def prior_edges(flat_chain, names, lo, hi, uniform=None,
+                quantile: float = EDGE_QUANTILE, margin: float = EDGE_MARGIN,
+                sigma_cap: float = 0.1) -> list[dict]:
+    """The posteriors piled up against a uniform prior's edge, as records.
 
     flat_chain : (nsamples, nfree) posterior samples (any unit, that of the parameters);
     names : (nfree,) parameter names; lo, hi : (nfree,) prior bounds; uniform : (nfree,)
     bool, True for the parameters to check (those with a uniform prior; default all).
-    A parameter warns at its lower edge when its ``quantile`` quantile is below
-    lo + δ, at its upper edge when its 1 − ``quantile`` quantile is above hi − δ, with
+    A parameter is at its lower edge when its ``quantile`` quantile is below lo + δ, at
+    its upper edge when its 1 − ``quantile`` quantile is above hi − δ, with
     δ = min(``margin`` (hi − lo), ``sigma_cap`` σ) and σ the sample standard deviation.
-    Parameters with non-finite bounds are skipped.
+    Parameters with non-finite bounds are skipped. One dict per edge reached: name, edge
+    ("lower" or "upper"), bound, probability (the quantile's level), value (the
+    quantile), delta, width (hi − lo); the same units as the parameter.
     """
     x = np.asarray(flat_chain, float)
     x = x.reshape(-1, 1) if x.ndim == 1 else x
@@ -66,17 +71,29 @@ def prior_edge_warnings(flat_chain, names, lo, hi, uniform=None,
     for k, name in enumerate(names):
         if not (check[k] and math.isfinite(lo[k]) and math.isfinite(hi[k])):
             continue
-        width = hi[k] - lo[k]
-        delta = min(margin * width, sigma_cap * sigma[k])
+        width = float(hi[k] - lo[k])
+        delta = float(min(margin * width, sigma_cap * sigma[k]))
         for edge, bound, q, p, near in (
                 ("lower", lo[k], q_lo[k], quantile, q_lo[k] - lo[k] < delta),
                 ("upper", hi[k], q_hi[k], 1 - quantile, hi[k] - q_hi[k] < delta)):
             if near:
-                out.append(f"{name}: the posterior piles up at its {edge} prior edge {bound:g} "
-                           f"({100 * p:g} % quantile {q:.4g}, within δ = {delta:.3g} = "
-                           f"min({100 * margin:g} % of the width {width:g}, {sigma_cap:g} σ)"
-                           f"): the prior, not the data, bounds {name}")
+                out.append(dict(name=str(name), edge=edge, bound=float(bound),
+                                probability=float(p), value=float(q), delta=delta,
+                                width=width))
     return out
+
+
+def prior_edge_warnings(flat_chain, names, lo, hi, uniform=None,
+                        quantile: float = EDGE_QUANTILE, margin: float = EDGE_MARGIN,
+                        sigma_cap: float = 0.1) -> list[str]:
+    """Warnings for posteriors piled up against a uniform prior's edge: one sentence per
+    record of :func:`prior_edges` (same arguments)."""
+    return [f"{e['name']}: the posterior piles up at its {e['edge']} prior edge "
+            f"{e['bound']:g} ({100 * e['probability']:g} % quantile {e['value']:.4g}, within "
+            f"δ = {e['delta']:.3g} = min({100 * margin:g} % of the width {e['width']:g}, "
+            f"{sigma_cap:g} σ)): the prior, not the data, bounds {e['name']}"
+            for e in prior_edges(flat_chain, names, lo, hi, uniform, quantile, margin,
+                                 sigma_cap)]
 
 
 def best_sample(chain, log_prob) -> np.ndarray:

@@ -242,6 +242,7 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         chain_length_warnings,
         chi2_warnings,
         prior_edge_warnings,
+        prior_edges,
         steps_over_tau,
     )
     from .fisher_matrix import fisher
@@ -277,10 +278,11 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
     theta_best = best_sample(res.chain, res.log_prob)
     chi2_best = float(res.likelihood.chi2(theta_best)[0])
     ndof = int(data.size) - params.nfree
+    bounds = dict(lo=[p.min for p in params.free], hi=[p.max for p in params.free],
+                  uniform=[p.prior == "uniform" for p in params.free])
+    edges = prior_edges(res.flat_chain, names, **bounds)
     warnings = (
-        prior_edge_warnings(res.flat_chain, names, [p.min for p in params.free],
-                            [p.max for p in params.free],
-                            uniform=[p.prior == "uniform" for p in params.free])
+        prior_edge_warnings(res.flat_chain, names, **bounds)
         + chi2_warnings(chi2_best, data.size, params.nfree)
         + chain_length_warnings(res.autocorr_time, kept, names)
         + ([f"no Fisher σ: {fisher_error} (covariance '{a.covariance}', {icov.negative} "
@@ -301,6 +303,9 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         "best_fit": {n: float(v) for n, v in zip(names, theta_best)},
         "chi2_best": chi2_best, "ndata": int(data.size), "ndof": ndof,
         "chi2_best_over_ndof": chi2_best / ndof if ndof > 0 else None,
+        "prior_edges": [{"name": e["name"], "edge": e["edge"], "bound": e["bound"]}
+                        for e in edges],
+        "chi2_negative": bool(chi2_best < 0),
         "acceptance_fraction": float(np.mean(res.acceptance_fraction)),
         "autocorr_time": [float(x) for x in res.autocorr_time],
         "kept_steps_over_tau": steps_over_tau(kept, res.autocorr_time),

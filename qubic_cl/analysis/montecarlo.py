@@ -42,7 +42,7 @@ from ..io import InputFileError, load_npz, read_json
 from ..mapmaking.deflation import Recycler
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
-           "load_realizations", "noise_maps", "check_output_folder"]
+           "load_realizations", "noise_maps", "check_output_folder", "pcg_summary"]
 
 
 def realization_seeds(seed: int, k: int) -> tuple:
@@ -163,10 +163,14 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
 
 
 def _save_realization(path, c, rec):
+    """One realisation's file: its maps and seeds, and how far its PCG went (niter,
+    converged, the final relative residual ‖r‖/‖b‖ and the tolerance asked)."""
     from ..io import save_npz
+    residual = float(rec.history[-1]["residual"]) if rec.history else np.nan
     save_npz(path, maps=rec.maps.astype(np.float32), seenpix=rec.seenpix, nus=rec.nus,
              fwhm=rec.fwhm, seed_noise=c.noise.seed, seed_planck=c.mapmaking.seed_planck,
-             niter=rec.niter, converged=rec.converged)
+             niter=rec.niter, converged=rec.converged, residual=residual,
+             tol=c.mapmaking.tol)
 
 
 def _harvest(cfg) -> int:
@@ -177,12 +181,15 @@ def _harvest(cfg) -> int:
 
 
 def load_realizations(paths) -> dict:
-    """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm, and
-    seed_planck (nreal,) (the external data's noise seed of each realisation)."""
+    """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm,
+    seed_planck (nreal,) (the external data's noise seed of each realisation), and the
+    PCG record of each: niter (nreal,) int, converged (nreal,) bool, residual and tol
+    (nreal,) float (the final ‖r‖/‖b‖ and the tolerance asked; NaN in files written
+    before they were stored)."""
     paths = list(paths)
     if not paths:
         raise ValueError("paths: no realisation files")
-    maps, seeds = [], []
+    maps, seeds, pcg = [], [], {k: [] for k in ("niter", "converged", "residual", "tol")}
     for p in paths:
         f = load_npz(p, hint="delete it and run the same command again to recompute it")
         missing = {"maps", "seed_planck", "seenpix", "nus", "fwhm"} - set(f)
@@ -191,8 +198,37 @@ def load_realizations(paths) -> dict:
         maps.append(f["maps"])
         seeds.append(int(f["seed_planck"]))
         seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
+        for k, missing_value in (("niter", -1), ("converged", False), ("residual", np.nan),
+                                 ("tol", np.nan)):
+            pcg[k].append(f[k][()] if k in f else missing_value)
     return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
-                seed_planck=np.array(seeds))
+                seed_planck=np.array(seeds), niter=np.array(pcg["niter"], int),
+                converged=np.array(pcg["converged"], bool),
+                residual=np.array(pcg["residual"], float), tol=np.array(pcg["tol"], float))
+
+
+def pcg_summary(data: dict) -> dict:
+    """How far the PCGs of stacked realisations (:func:`load_realizations`) went: nreal,
+    iterations (min, max), the largest final relative residual and tolerance (None when
+    not recorded), and the indices of the realisations that did not converge."""
+    res, tol = data["residual"], data["tol"]
+    return {"nreal": int(len(data["niter"])),
+            "niter_min": int(data["niter"].min()), "niter_max": int(data["niter"].max()),
+            "residual_max": float(np.nanmax(res)) if np.isfinite(res).any() else None,
+            "tol": float(np.nanmax(tol)) if np.isfinite(tol).any() else None,
+            "not_converged": [int(k) for k in np.flatnonzero(~data["converged"])]}
+
+
+def _log_pcg(summary: dict, log) -> None:
+    bad = summary["not_converged"]
+    res = summary["residual_max"]
+    log(f"  PCG of the {summary['nreal']} realisations: {summary['niter_min']}–"
+        f"{summary['niter_max']} iterations"
+        + (f", final ‖r‖/‖b‖ ≤ {res:.2e} (tol {summary['tol']:.0e})" if res is not None
+           else "")
+        + (f"; WARNING: {len(bad)} did not reach the tolerance (realisations "
+           f"{', '.join(map(str, bad[:10]))}{', ...' if len(bad) > 10 else ''}); a larger "
+           "mapmaking.maxiter needs a new output folder" if bad else ""))
 
 
 def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:
@@ -204,7 +240,9 @@ def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:
     c.validate()
     paths = run_noise_realizations(c, cfg.analysis.nreal, Path(out) / f"noise_nrec{nrec}",
                                    progress=progress, log=log)
-    return load_realizations(paths)
+    data = load_realizations(paths)
+    _log_pcg(pcg_summary(data), log)
+    return data
 
 
 #: solver settings that change the cost of a realisation, not its maps (beyond the PCG

@@ -228,13 +228,16 @@ def noise_budget(cfg, realisations, nrec: int, spectra=None, cache_dir=None,
 
     Returns a JSON-ready dict: ``bands`` (per band: NEPs, σ, response, NET, ideal
     depths), ``maps`` (per map: measured depth, ratio, N_ℓ^BB), ``band_mean`` (nrec > 1),
-    ``patch``, ``ell_eff``, and the settings.
+    ``patch``, ``ell_eff``, ``pcg`` (how far the realisations' PCGs went,
+    ``montecarlo.pcg_summary``, when ``realisations`` has their record), and the
+    settings.
     """
     from .. import constants as C
     from ..instrument.instrument import QubicInstrument
     from ..instrument.nep import photon_nep
     from ..noise import duration_factor, white_sigma
     from ..scanning import pointing_from_config
+    from .montecarlo import pcg_summary
     c = copy.deepcopy(cfg)
     c.bands.nrec = int(nrec)
     c.validate()
@@ -352,6 +355,7 @@ def noise_budget(cfg, realisations, nrec: int, spectra=None, cache_dir=None,
         "nl_bb_source": None if sp is None else sp.get("source", "given"),
         "nl_bb_unavailable": sp_note if spectra is None and sp is None else
         ("not computed" if spectra is False else None),
+        "pcg": pcg_summary(realisations) if "niter" in realisations else None,
         "units": {"nep": "W/sqrt(Hz)", "sigma_sample": "W", "response": "W/uK_CMB",
                   "net": "uK_CMB sqrt(s)", "depth": "uK_CMB arcmin", "nl_bb": "D_ell uK^2"},
     })
@@ -397,6 +401,15 @@ def budget_markdown(budget: dict, reference: dict | None = None) -> str:
         f"({B['estimator']} estimator, {B['precision']}). Patch (seenpix): {pt['npix']} "
         f"pixels, {pt['area_deg2']:.4g} deg² (f_sky {pt['fsky']:.4f}), pixel side "
         f"{pt['pixel_side_arcmin']:.4g} arcmin.", "",
+    ]
+    if B.get("pcg"):
+        g = B["pcg"]
+        lines += [f"PCG of the noise maps: {g['niter_min']}–{g['niter_max']} iterations"
+                  + (f", final ‖r‖/‖b‖ ≤ {g['residual_max']:.2e} (tol {g['tol']:.0e})"
+                     if g["residual_max"] is not None else "")
+                  + (f"; {len(g['not_converged'])} realisation(s) did not reach the "
+                     "tolerance" if g["not_converged"] else "") + ".", ""]
+    lines += [
         "## Detectors: NEP → σ → NET → ideal depth", "",
         "Per band, mean [min, max] over the detectors. NEP_tot = √(NEP_det² + NEP_pho²); "
         "σ = NEP_tot/√(2τ) × duration factor (the TOD white noise); R = mean of H·1 (a "

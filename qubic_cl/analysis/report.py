@@ -15,6 +15,15 @@ def _ordering(sig: dict) -> tuple:
     return tuple(sorted(sig, key=sig.get))
 
 
+def _bounded(fit: dict) -> bool:
+    """Whether a case's posterior is bounded by the prior or its χ² is negative: from
+    ``fit.json``'s ``prior_edges`` / ``chi2_negative``, or, in a fit.json written before
+    those keys, from the text of its warnings."""
+    if "prior_edges" in fit:
+        return bool(fit["prior_edges"]) or bool(fit.get("chi2_negative"))
+    return any("prior edge" in x or "negative χ²" in x for x in fit.get("warnings") or [])
+
+
 def write_report(cfg, out) -> Path:
     """``report.md`` and ``forecast.json`` from every ``case<N>/fit.json`` in ``out``."""
     from ..io import read_json, save_text
@@ -73,13 +82,13 @@ def write_report(cfg, out) -> Path:
                   f"{' < '.join(f'case {c}' for c in ordering)}; the paper's: "
                   f"{' < '.join(f'case {c}' for c in PAPER_ORDER)} — "
                   f"{'reproduced' if same else 'NOT reproduced'}."]
-        bounded = [c for c, f in fits.items()
-                   if any("prior edge" in x or "negative χ²" in x
-                          for x in f.get("warnings") or [])]
+        bounded = [c for c, f in fits.items() if _bounded(f)]
         if bounded:
-            lines.append(f"Cases {', '.join(map(str, bounded))} have a posterior bounded by "
-                         "the prior or a negative χ² (see the warnings): their MCMC σ(r) "
-                         "says nothing about the data, and neither does this ordering.")
+            one = len(bounded) == 1
+            lines.append(f"{'Case' if one else 'Cases'} {', '.join(map(str, bounded))} "
+                         f"{'has' if one else 'have'} a posterior bounded by the prior or a "
+                         f"negative χ² (see the warnings): {'its' if one else 'their'} MCMC "
+                         "σ(r) says nothing about the data, and neither does this ordering.")
         lines.append("")
     lines += ["Per case: `case<N>/fit.json` (posterior summary, Fisher σ, diagnostics), "
               "`chain.npz`, `triangle.png` (posterior with Fisher ellipses), `spectra.png` "

@@ -9,6 +9,7 @@ from qubic_cl.analysis.diagnostics import (
     chain_length_warnings,
     chi2_warnings,
     prior_edge_warnings,
+    prior_edges,
     steps_over_tau,
 )
 
@@ -59,6 +60,24 @@ def test_posterior_pushed_into_the_upper_edge_warns():
     chain = chain[chain[:, 2] <= HI[2]]
     (w,) = prior_edge_warnings(chain, NAMES, LO, HI)
     assert w.startswith("alpha_d:") and "upper prior edge 10" in w and "97.5 % quantile" in w
+
+
+def test_prior_edge_records_match_the_warnings():
+    """Two edges reached (A_d truncated at 0, alpha_d pushed into 10): one record each,
+    with the bound, the quantile and its level, in the order of the warnings."""
+    chain = gaussian_chain([0.0, 0.0, 11.0], [0.05, 0.5, 1.0])
+    chain[:, 1] = np.abs(chain[:, 1])
+    chain = chain[chain[:, 2] <= HI[2]]
+    recs = prior_edges(chain, NAMES, LO, HI)
+    assert [(e["name"], e["edge"], e["bound"]) for e in recs] == [("A_d", "lower", 0.0),
+                                                                  ("alpha_d", "upper", 10.0)]
+    assert recs[0]["probability"] == 0.025 and recs[1]["probability"] == 0.975
+    assert recs[0]["value"] == np.quantile(chain[:, 1], 0.025)
+    assert recs[0]["value"] - recs[0]["bound"] < recs[0]["delta"]
+    ws = prior_edge_warnings(chain, NAMES, LO, HI)
+    assert [w.split(":")[0] for w in ws] == ["A_d", "alpha_d"]
+    assert prior_edges(gaussian_chain([0.01, 5.0, -0.4], [0.05, 1.0, 0.3]),
+                       NAMES, LO, HI) == []
 
 
 def test_gaussian_prior_parameters_not_checked():

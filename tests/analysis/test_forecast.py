@@ -50,6 +50,11 @@ def test_chain_writes_every_output(forecast):
         assert all(isinstance(w, str) for w in fit["warnings"])
         assert fit["ndof"] == fit["ndata"] - len(fit["free"]) and fit["chi2_best"] >= 0
         assert "chi2_fiducial" in fit and set(fit["best_fit"]) == set(fit["free"])
+        # the machine-readable prior-edge findings say what the warnings say
+        assert fit["chi2_negative"] is (fit["chi2_best"] < 0)
+        assert len(fit["prior_edges"]) == sum("prior edge" in w for w in fit["warnings"])
+        assert all(e["name"] in fit["free"] and e["edge"] in ("lower", "upper")
+                   for e in fit["prior_edges"])
     summary = json.loads((out / "forecast.json").read_text())
     assert set(summary["cases"]) == {"1", "4"} and summary["ordering"] is None
 

@@ -5,6 +5,7 @@ import pytest
 from qubic_cl.analysis.montecarlo import (
     load_realizations,
     noise_config,
+    pcg_summary,
     realization_seeds,
     run_noise_realizations,
 )
@@ -45,6 +46,10 @@ def test_resume_never_recomputes(tmp_path, solver):
     assert data["maps"].shape == (2, 1, 3, 12 * 16 ** 2)
     assert list(data["seed_planck"]) == [realization_seeds(cfg.noise.seed, k)[1] for k in (0, 1)]
     assert not np.array_equal(data["maps"][0], data["maps"][1])
+    # each file records how far its PCG went: converged below the Monte-Carlo tolerance
+    assert np.all(data["converged"]) and np.all(data["niter"] > 0)
+    assert np.all(data["tol"] == 1e-8) and np.all(data["residual"] < 1e-8)
+    assert pcg_summary(data)["not_converged"] == []
     # a fresh run of realisation 1 alone reproduces it exactly
     other = tmp_path / "again"
     run_noise_realizations(cfg, 2, other, progress=False, log=lambda *a: None)
@@ -57,3 +62,24 @@ def test_resume_never_recomputes(tmp_path, solver):
         diff = np.sqrt(np.mean((again - data["maps"][1])[..., sp] ** 2, axis=-1))
         assert np.all(diff < 1e-5 * rms), diff / rms
     assert np.all(np.abs(data["maps"][:, :, :, sp]).sum(axis=-1) > 0)
+
+
+def test_pcg_record_of_files_without_it_and_unconverged_solves(tmp_path):
+    """A file written before the residual was stored loads with NaN residual / tol; a
+    realisation stopped by maxiter is reported by index, with the warning in the log."""
+    from qubic_cl.analysis.montecarlo import _log_pcg
+    cfg = tiny()
+    cfg.mapmaking.mc_tol, cfg.mapmaking.maxiter = 1e-12, 3
+    paths = run_noise_realizations(cfg, 2, tmp_path, progress=False, log=lambda *a: None)
+    with np.load(paths[1]) as f:
+        old = {k: f[k] for k in f.files if k not in ("residual", "tol")}
+    np.savez(paths[1], **old)
+    data = load_realizations(paths)
+    assert not data["converged"].any() and list(data["niter"]) == [3, 3]
+    assert data["residual"][0] > 1e-12 and np.isnan(data["residual"][1])
+    assert np.isnan(data["tol"][1])
+    g = pcg_summary(data)
+    assert g["not_converged"] == [0, 1] and g["residual_max"] == data["residual"][0]
+    logs = []
+    _log_pcg(g, logs.append)
+    assert "WARNING: 2 did not reach the tolerance (realisations 0, 1)" in logs[0]

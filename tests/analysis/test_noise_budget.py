@@ -211,9 +211,12 @@ def test_noise_command_writes_budget(tmp_path):
         for m in B["maps"]:
             assert all(r > 1 for r in m["ratio"])        # no estimator beats the ideal
             assert len(m["nl_bb"]) == len(B["ell_eff"])
+        g = B["pcg"]                                     # how far the solves went
+        assert g["nreal"] == 3 and g["not_converged"] == [] and g["niter_min"] > 0
+        assert g["tol"] == cfg.mapmaking.mc_tol and 0 < g["residual_max"] < g["tol"]
         md = (folder / BUDGET_MD).read_text()
         for s in ("NEP_tot", "NET_array", "ideal depth Q/U", "## Measured map depth",
-                  "N_ℓ^BB", "cost"):
+                  "N_ℓ^BB", "cost", "PCG of the noise maps"):
             assert s in md
     md2 = (out / "noise_nrec2" / BUDGET_MD).read_text()
     assert "With one map per band (noise_nrec1)" in md2

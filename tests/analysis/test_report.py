@@ -39,3 +39,24 @@ def test_ordering_of_prior_bounded_fits_is_flagged(tmp_path):
     text = _write(tmp_path, fits)
     assert "case 4 < case 1 < case 2 < case 3" in text and "NOT reproduced" in text
     assert "Cases 3, 4 have a posterior bounded by the prior" in text
+
+
+def test_bounded_cases_read_from_the_structured_keys(tmp_path):
+    """fit.json's prior_edges / chi2_negative decide, not the wording of the warnings; a
+    fit.json without those keys (older files) falls back to the warnings' text."""
+    fits = {c: _fit(c, s) for c, s in zip(CASES, (0.02, 0.04, 0.6, 3e-5))}
+    for c in (1, 2):
+        fits[c].update(prior_edges=[], chi2_negative=False)
+    fits[2]["warnings"] = ["a warning whose words say prior edge but is not one"]
+    fits[3].update(prior_edges=[{"name": "r", "edge": "upper", "bound": 1.0}],
+                   chi2_negative=False)
+    fits[4].update(prior_edges=[], chi2_negative=True)
+    text = _write(tmp_path, fits)
+    assert "Cases 3, 4 have a posterior bounded by the prior" in text
+
+
+def test_bounded_cases_from_the_warnings_of_older_fits(tmp_path):
+    fits = {c: _fit(c, s) for c, s in zip(CASES, (0.02, 0.04, 0.6, 3e-5))}
+    fits[2]["warnings"] = ["alpha_d: the posterior piles up at its upper prior edge 10 (...)"]
+    text = _write(tmp_path, fits)
+    assert "Case 2 has a posterior bounded by the prior" in text
