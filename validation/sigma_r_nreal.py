@@ -23,6 +23,14 @@ as such, not dropped silently.
 
 Writes ``sigma_r_vs_nreal.json`` and ``sigma_r_vs_nreal.png`` into ``--out`` (default the
 folder) and prints the table with the time of each stage.
+
+``--keep FILE`` (an earlier ``sigma_r_vs_nreal.json``) keeps that file's rows for the cases
+not recomputed, so that one case run again on more realisations (case 1 needs only the
+nrec 1 Monte-Carlo) updates the table and figure of all four; the result records, in
+``kept``, which cases came from which file and folder:
+
+    .venv/bin/python validation/sigma_r_nreal.py --default --folder /work/mc200/forecast \
+        --cases 1 --keep validation/results/sigma_r_vs_nreal_full.json --out /work/sr
 """
 from __future__ import annotations
 
@@ -96,6 +104,26 @@ def study(cfg, folder: Path, cases, nreals, methods, mcmc=False, log=print) -> d
                 paper_sigma_r={c: PAPER_SIGMA_R[c] for c in cases})
 
 
+def merge(res: dict, earlier: dict) -> dict:
+    """``res`` with the rows of ``earlier`` (a result of :func:`study`, as read from its
+    JSON) for the cases ``res`` does not have; ``kept`` lists, per earlier file, the
+    cases taken from it and the folder of their spectra."""
+    mine = set(res["cases"])
+    cases = [int(c) for c in earlier["cases"] if int(c) not in mine]
+    if not cases:
+        return res
+    out = dict(res)
+    out["rows"] = list(res["rows"]) + [r for r in earlier["rows"] if int(r["case"]) in cases]
+    out["cases"] = sorted(mine | set(cases))
+    out["methods"] = list(dict.fromkeys(list(res["methods"]) + list(earlier["methods"])))
+    out["nreal"] = sorted(set(res["nreal"]) | set(earlier["nreal"]))
+    out["paper_sigma_r"] = {c: PAPER_SIGMA_R[c] for c in out["cases"]}
+    out["rows"].sort(key=lambda r: (r["case"], r["nreal"], METHODS.index(r["method"])))
+    out["kept"] = list(earlier.get("kept", [])) + [
+        dict(cases=cases, folder=earlier["folder"], seconds=earlier.get("seconds"))]
+    return out
+
+
 def _fmt(x, digits=4):
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -157,6 +185,8 @@ def main():
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--mcmc", action="store_true", help="emcee σ(r) on the nested subsets")
     ap.add_argument("--out", default="", help="output folder (default: --folder)")
+    ap.add_argument("--keep", default="", help="an earlier sigma_r_vs_nreal.json whose rows "
+                    "of the other cases are kept")
     args = ap.parse_args()
     from qubic_cl.config import SimulationConfig
     if args.small:
@@ -176,11 +206,22 @@ def main():
     if missing:
         ap.error(f"--folder: {folder} has no case<N>/spectra.npz for case(s) {missing} "
                  "(run qubic-cl forecast into it first)")
+    earlier = None
+    if args.keep:
+        from qubic_cl.io import read_json
+        try:
+            earlier = read_json(args.keep)
+        except (OSError, ValueError) as e:
+            ap.error(f"--keep: cannot read {args.keep} ({e})")
+        if not {"cases", "rows", "methods", "folder"} <= set(earlier):
+            ap.error(f"--keep: {args.keep} is not a sigma_r_vs_nreal.json")
     out = Path(args.out or folder)
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     res = study(cfg, folder, args.cases, sorted(args.nreal), args.methods, args.mcmc)
     res["seconds"] = time.perf_counter() - t
+    if earlier is not None:
+        res = merge(res, earlier)
     save_text(out / "sigma_r_vs_nreal.json", json.dumps(res, indent=1))
     figure(res, out / "sigma_r_vs_nreal.png")
     print(table(res))
