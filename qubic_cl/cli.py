@@ -255,7 +255,7 @@ def _reconstruct_steps(args):
             print(f"resuming the PCG from its checkpoint {ckpt}")
         t0 = time.perf_counter()
         rec = reconstruct(cfg, data.pointing, data.tods, data.true_maps, checkpoint=ckpt,
-                          progress=not args.quiet)
+                          progress=not args.quiet, heartbeat=print if args.quiet else None)
         written = write_reconstruction(rec, cfg, out)
         ckpt.unlink(missing_ok=True)
     print(f"reconstruction ({rec.estimator} estimator, convolution {cfg.mapmaking.convolution})"

@@ -67,7 +67,7 @@ from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
 from .montecarlo import check_output_folder, noise_maps
 from .report import write_report
 
-__all__ = ["case_likelihood", "run_forecast"]
+__all__ = ["case_likelihood", "run_forecast", "sky_record", "sky_warnings"]
 
 RECOMPUTE = "delete it and run the same command again to recompute it"
 
@@ -82,15 +82,46 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         c.noise.enabled = False
         c.mapmaking.planck_noise = False
         t = time.perf_counter()
-        _, rec = simulate_and_reconstruct(c)             # no progress bars, silent
+        # no progress bars; a PCG line now and then (a full-scale solve takes minutes)
+        _, rec = simulate_and_reconstruct(c, heartbeat=lambda line: log(
+            f"  sky reconstruction ({path.name}), {line.strip()}"))
+        residual = float(rec.history[-1]["residual"]) if rec.history else np.nan
         save_npz(path, maps=rec.maps, true_maps=rec.true_maps, nus=rec.nus, fwhm=rec.fwhm,
                  bands=rec.bands, seenpix=rec.seenpix, coverage=rec.coverage,
-                 niter=rec.niter, converged=rec.converged)
+                 niter=rec.niter, converged=rec.converged, residual=residual,
+                 tol=c.mapmaking.tol)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
-            f"{time.perf_counter() - t:.0f} s")
+            f"‖r‖/‖b‖ = {residual:.2e} (tol {c.mapmaking.tol:.0e}, "
+            f"{'converged' if rec.converged else 'NOT converged: stopped at mapmaking.maxiter'}"
+            f"), {time.perf_counter() - t:.0f} s")
     else:
         log(f"  sky reconstruction {path.name}: already done, reused")
-    return load_npz(path, hint=RECOMPUTE)
+    sky = load_npz(path, hint=RECOMPUTE)
+    sky["record"] = sky_record(sky, path)
+    return sky
+
+
+def sky_record(sky, path) -> dict:
+    """How far a sky reconstruction's PCG went (``fit.json`` key ``sky_reconstruction``):
+    file, niter, converged, final ‖r‖/‖b‖ and tol (None in files written before they
+    were stored)."""
+    def get(k, cast):
+        return cast(sky[k][()]) if k in sky and np.isfinite(sky[k]).all() else None
+    return {"file": Path(path).name, "niter": get("niter", int),
+            "converged": None if "converged" not in sky else bool(sky["converged"]),
+            "residual": get("residual", float), "tol": get("tol", float)}
+
+
+def sky_warnings(record: dict) -> list[str]:
+    """A warning when the sky reconstruction behind a case's data stopped before its
+    tolerance (its maps are off by about the residual, the data vector with them)."""
+    if record.get("converged") is not False:
+        return []
+    res, tol = record.get("residual"), record.get("tol")
+    return [f"the sky reconstruction {record['file']} stopped at {record['niter']} PCG "
+            f"iterations (mapmaking.maxiter) before its tolerance"
+            + (f": ‖r‖/‖b‖ = {res:.2e} against tol {tol:.0e}" if res is not None and
+               tol is not None else "")]
 
 
 def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
@@ -233,8 +264,9 @@ def case_likelihood(cfg, case, sp, log=lambda *a: None) -> dict:
                 data=data, cov=cov, icov=icov, fsky=fsky, nclip=nclip)
 
 
-def _fit_case(cfg, case, sp, out, log) -> dict:
-    """Likelihood, emcee posterior and Fisher σ of one case; writes its outputs."""
+def _fit_case(cfg, case, sp, out, log, sky: dict | None = None) -> dict:
+    """Likelihood, emcee posterior and Fisher σ of one case; writes its outputs. ``sky``:
+    the record of its sky reconstruction (:func:`sky_record`)."""
     from .. import plots
     from ..io import save_npz, save_text
     from .diagnostics import (
@@ -285,6 +317,7 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         prior_edge_warnings(res.flat_chain, names, **bounds)
         + chi2_warnings(chi2_best, data.size, params.nfree)
         + chain_length_warnings(res.autocorr_time, kept, names)
+        + sky_warnings(sky or {})
         + ([f"no Fisher σ: {fisher_error} (covariance '{a.covariance}', {icov.negative} "
             "negative eigenvalue(s))"] if fisher_error else []))
     summary = {
@@ -306,6 +339,7 @@ def _fit_case(cfg, case, sp, out, log) -> dict:
         "prior_edges": [{"name": e["name"], "edge": e["edge"], "bound": e["bound"]}
                         for e in edges],
         "chi2_negative": bool(chi2_best < 0),
+        "sky_reconstruction": sky,
         "acceptance_fraction": float(np.mean(res.acceptance_fraction)),
         "autocorr_time": [float(x) for x in res.autocorr_time],
         "kept_steps_over_tau": steps_over_tau(kept, res.autocorr_time),
@@ -426,7 +460,7 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
             sky = _sky_reconstruction(cfg, case, out, log)
             sp = _case_spectra(cfg, case, out, noise[nrec], sky, progress, log)
             noise_spectra.setdefault(nrec, (c, sp))
-            results[c] = _fit_case(cfg, case, sp, out, log)
+            results[c] = _fit_case(cfg, case, sp, out, log, sky["record"])
         for nrec, (c, sp) in sorted(noise_spectra.items()):
             _write_budget(cfg, nrec, noise[nrec], c, sp, out, log)
         report = write_report(cfg, out)

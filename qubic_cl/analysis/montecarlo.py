@@ -125,7 +125,9 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
             log(f"  deflation: {nvec} Ritz vectors from the solve of realisation 0")
             c0 = noise_config(cfg, 0)
             with parallel.using(comm):
-                rec0 = simulate_and_reconstruct(c0, recycle=recycle, comm=comm)[1]
+                rec0 = simulate_and_reconstruct(
+                    c0, recycle=recycle, comm=comm,
+                    heartbeat=None if progress else _heartbeat(log, [0]))[1]
                 if 0 in todo:
                     _save_realization(paths[0], c0, rec0)
             todo = [k for k in todo if k != 0]
@@ -137,13 +139,16 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     for chunk in chunks[g::ngroups]:               # this group's batches
         cfgs = [noise_config(cfg, k) for k in chunk]
         t = time.perf_counter()
+        # without the bar, a line now and then while a long batch solves
+        beat = None if progress else _heartbeat(log, chunk)
         with parallel.using(group):                # its root writes its files
             if len(chunk) == 1:
-                recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle, comm=group)[1]]
+                recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle, comm=group,
+                                                 heartbeat=beat)[1]]
             else:
                 ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
                 recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt, recycle=recycle,
-                                                      comm=group)
+                                                      comm=group, heartbeat=beat)
                 if group.is_root:
                     ckpt.unlink(missing_ok=True)
             for k, c, rec in zip(chunk, cfgs, recs):
@@ -160,6 +165,13 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         dt = time.perf_counter() - t_all
         log(f"  {len(todo)} noise realisations in {dt:.0f} s ({dt / len(todo):.1f} s each)")
     return paths
+
+
+def _heartbeat(log, chunk):
+    """The PCG heartbeat of the batch ``chunk`` (realisation indices) through ``log``."""
+    name = f"realisation {chunk[0]}" if len(chunk) == 1 else \
+        f"realisations {chunk[0]}-{chunk[-1]}"
+    return lambda line: log(f"  {name}, {line.strip()}")
 
 
 def _save_realization(path, c, rec):

@@ -54,6 +54,7 @@ from ..sky.maps import SMOOTHING_ITER
 from ..sky.model import foreground_sky
 from ..sky.seds import dust_sed
 from .external import external_data
+from .heartbeat import pcg_progress
 from .pcg import pcg
 from .preconditioner import (
     BandsPreconditioner,
@@ -167,7 +168,8 @@ class System:
 
 
 def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkpoint=None,
-                progress: bool = True, log=print, recycle=None, comm=None) -> Reconstruction:
+                progress: bool = True, log=print, recycle=None, comm=None,
+                heartbeat=None) -> Reconstruction:
     """Reconstruct the ``bands.nrec`` sub-band maps of every band.
 
     cfg : validated SimulationConfig (instrument, bands, noise, sky model for the
@@ -180,9 +182,9 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
     comm : communicator (:mod:`qubic_cl.parallel`; default the current one): its ranks
         share the detectors (the TOD and σ given may be all of them or this rank's), each
         gets the same maps; only its root writes the checkpoint.
+    heartbeat : optional log callable: without progress bars, a PCG progress line at
+        most every ``heartbeat.HEARTBEAT_S`` seconds (long unattended solves).
     """
-    from tqdm import tqdm
-
     comm = parallel.current() if comm is None else comm
     log = parallel.root_log(log, comm)
     with parallel.using(comm):
@@ -190,8 +192,8 @@ def reconstruct(cfg, pointing, tods: dict, true_maps: dict | None = None, checkp
         m = cfg.mapmaking
         problem, pixels, timings = sys_.problem, sys_.problem.pixels, sys_.timings
         t = time.perf_counter()
-        bar = tqdm(total=m.maxiter, desc="PCG", unit="it",
-                   disable=not (progress and comm.is_root), leave=False)
+        bar = pcg_progress(m.maxiter, "PCG", progress and comm.is_root,
+                           parallel.root_log(heartbeat, comm) if heartbeat else None)
         defl, krylov = _recycled(recycle, sys_.b.shape)
         res = pcg(problem.A, sys_.b, sys_.M, tol=m.tol, maxiter=m.maxiter,
                   checkpoint=checkpoint, checkpoint_every=m.checkpoint_every, progress=bar,
@@ -241,7 +243,8 @@ def _build_recycled(recycle, krylov, problem, timings, log):
 
 
 def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint=None,
-                      progress: bool = True, log=print, recycle=None, comm=None) -> list:
+                      progress: bool = True, log=print, recycle=None, comm=None,
+                      heartbeat=None) -> list:
     """Reconstruct k data sets that share one system matrix A, solved together.
 
     cfgs : k SimulationConfig that differ at most in their random seeds (noise.seed,
@@ -255,19 +258,18 @@ def reconstruct_batch(cfgs, pointing, tods_list, true_maps_list=None, checkpoint
     (:func:`~qubic_cl.mapmaking.pcg_batch.pcg_batch`: each map equals the
     :func:`reconstruct` one bit for bit in float64). The estimator ``fixed-outside`` is
     not batched. recycle : as :func:`reconstruct` (the first data set's solve is the one
-    recorded; 'independent' only). comm : as :func:`reconstruct`.
+    recorded; 'independent' only). comm, heartbeat : as :func:`reconstruct`.
     """
     comm = parallel.current() if comm is None else comm
     with parallel.using(comm):
         return _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint,
                                   progress and comm.is_root, parallel.root_log(log, comm),
-                                  recycle, comm)
+                                  recycle, comm,
+                                  parallel.root_log(heartbeat, comm) if heartbeat else None)
 
 
 def _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint, progress, log,
-                       recycle, comm) -> list:
-    from tqdm import tqdm
-
+                       recycle, comm, heartbeat=None) -> list:
     from .pcg_batch import pcg_batch
     from .pcg_block import pcg_block
     cfgs = list(cfgs)
@@ -299,8 +301,7 @@ def _reconstruct_batch(cfgs, pointing, tods_list, true_maps_list, checkpoint, pr
     B, truths = batch_rhs(sys_, cfgs, tods_list, true_maps_list)
     timings["rhs (batch)"] = time.perf_counter() - t
     t = time.perf_counter()
-    bar = tqdm(total=m.maxiter, desc=f"PCG x{k}", unit="it", disable=not progress,
-               leave=False)
+    bar = pcg_progress(m.maxiter, f"PCG x{k}", progress, heartbeat)
     defl, krylov = _recycled(recycle, B.shape[1:])
     if m.batch_solver == "block":
         if recycle is not None:

@@ -50,6 +50,11 @@ def test_chain_writes_every_output(forecast):
         assert all(isinstance(w, str) for w in fit["warnings"])
         assert fit["ndof"] == fit["ndata"] - len(fit["free"]) and fit["chi2_best"] >= 0
         assert "chi2_fiducial" in fit and set(fit["best_fit"]) == set(fit["free"])
+        sky = fit["sky_reconstruction"]                 # how far the sky's PCG went
+        assert sky["file"].startswith("sky_cmb") and (out / sky["file"]).is_file()
+        assert sky["converged"] and sky["niter"] > 0
+        assert sky["tol"] == cfg.mapmaking.tol and 0 < sky["residual"] < sky["tol"]
+        assert not any("sky reconstruction" in w for w in fit["warnings"])
         # the machine-readable prior-edge findings say what the warnings say
         assert fit["chi2_negative"] is (fit["chi2_best"] < 0)
         assert len(fit["prior_edges"]) == sum("prior edge" in w for w in fit["warnings"])
@@ -273,3 +278,21 @@ def test_singular_mc_covariance_refused_before_any_work(tmp_path):
     cfg.analysis.noise_covariance = "ell"
     from qubic_cl.analysis.forecast import check_covariance
     check_covariance(cfg, (1, 2, 3, 4))                             # 'ell': no limit
+
+
+def test_sky_reconstruction_stopped_by_maxiter_warns(tmp_path):
+    """A sky file whose PCG stopped at maxiter gives a fit warning with its residual; a
+    file written before the residual was stored still says it did not converge."""
+    from qubic_cl.analysis.forecast import sky_record, sky_warnings
+    from qubic_cl.io import save_npz
+    path = tmp_path / "sky_cmb_dust_nrec2.npz"
+    save_npz(path, niter=500, converged=False, residual=1.1e-6, tol=1e-8)
+    rec = sky_record(dict(np.load(path)), path)
+    assert rec == {"file": path.name, "niter": 500, "converged": False,
+                   "residual": 1.1e-6, "tol": 1e-8}
+    (w,) = sky_warnings(rec)
+    assert "sky_cmb_dust_nrec2.npz stopped at 500 PCG iterations" in w
+    assert "‖r‖/‖b‖ = 1.10e-06 against tol 1e-08" in w
+    old = sky_record({"niter": np.array(500), "converged": np.array(False)}, path)
+    assert old["residual"] is None and sky_warnings(old)[0].endswith("before its tolerance")
+    assert sky_warnings(dict(rec, converged=True)) == [] and sky_warnings({}) == []

@@ -83,3 +83,19 @@ def test_pcg_record_of_files_without_it_and_unconverged_solves(tmp_path):
     logs = []
     _log_pcg(g, logs.append)
     assert "WARNING: 2 did not reach the tolerance (realisations 0, 1)" in logs[0]
+
+
+def test_quiet_monte_carlo_logs_a_pcg_heartbeat(tmp_path, monkeypatch):
+    """Without progress bars a batch says, now and then, where its PCG is (here every
+    iteration: HEARTBEAT_S = 0)."""
+    import qubic_cl.mapmaking.heartbeat as heartbeat
+    monkeypatch.setattr(heartbeat, "HEARTBEAT_S", 0.0)
+    cfg = tiny()
+    cfg.mapmaking.mc_tol = 1e-4
+    logs = []
+    run_noise_realizations(cfg, 2, tmp_path, progress=False, log=logs.append)
+    beats = [x for x in logs if "s per iteration" in x]
+    niter = int(load_realizations([tmp_path / "noise_0000.npz"])["niter"][0])
+    assert len(beats) == niter and niter > 1
+    assert beats[0].startswith("  realisations 0-1, PCG x2: iteration 1 of at most ")
+    assert "residual" in beats[0]
