@@ -168,18 +168,31 @@ def _simulate_steps(args, then_reconstruct: bool = False):
           f"pointing ({est['nsamp']} samples), nsub {b.nsub}/band ({b.rule}), nrec {b.nrec}/band, "
           f"{cfg.instrument.ndet} detectors/band, {cfg.precision}")
     print(f"estimate on {est['device']}: {est['evaluations']:.3g} peak evaluations, "
-          f"~{est['seconds']:.0f} s, memory ~{_fmt_bytes(est['memory_total'])}")
+          f"~{est['seconds']:.0f} s at the nominal rate, memory "
+          f"~{_fmt_bytes(est['memory_total'])}")
     for k, v in est["memory"].items():
         print(f"    {k:<38} {_fmt_bytes(v)}")
+    rate = None
+    if args.dry_run:
+        # the kernels timed for a few seconds: this machine's speed, not the nominal one
+        from .simulation.throughput import measure_rate
+        rate = measure_rate(cfg)
+        print(f"measured now ({rate['nsamp']} samples, {rate['seconds']:.1f} s): H "
+              f"{rate['H'] / 1e6:.0f} M/s, Hᵀ {rate['HT'] / 1e6:.0f} M/s (nominal "
+              f"{est['rate'] / 1e6:.0f} M/s): the simulation's H ~"
+              f"{est['evaluations'] / rate['H']:.0f} s")
     if then_reconstruct:
         from .mapmaking.pipeline import estimate_memory
         rec_mem = sum(estimate_memory(cfg, est["nsamp"]).values())
         m = cfg.mapmaking
-        it = 2 * est["evaluations"] * (m.nsub_out or cfg.bands.nsub) / cfg.bands.nsub \
-            / est["rate"]
+        evals = est["evaluations"] * (m.nsub_out or cfg.bands.nsub) / cfg.bands.nsub
+        if rate is None:
+            it, how = 2 * evals / est["rate"], "H and Hᵀ at the nominal rate"
+        else:
+            it, how = evals / rate["H"] + evals / rate["HT"], "H and Hᵀ at the measured rates"
         print(f"reconstruction memory ~{_fmt_bytes(rec_mem)}; PCG ~{it:.0f} s per iteration "
-              f"(H and Hᵀ at the nominal rate, an upper bound: the kernels measure 2-3x "
-              f"faster), at most {m.maxiter} iterations: ≤ {it * m.maxiter / 3600:.1f} h")
+              f"({how}; a batch of k realisations costs less per realisation), at most "
+              f"{m.maxiter} iterations: ≤ {it * m.maxiter / 3600:.1f} h")
         _check_memory(args, rec_mem, "the reconstruction")
     _check_memory(args, est["memory_total"], "the simulation")
     if args.dry_run:

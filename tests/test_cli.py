@@ -59,6 +59,7 @@ def test_dry_run_writes_nothing(tmp_path, capsys):
     assert main(["simulate", "--out", str(out), "--dry-run"] + SMALL) == 0
     text = capsys.readouterr().out
     assert "estimate" in text and "peak evaluations" in text
+    assert "measured now" in text and "Hᵀ" in text      # the kernels timed on this device
     assert not out.exists()
 
 

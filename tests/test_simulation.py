@@ -50,3 +50,21 @@ def test_estimate_counts_evaluations():
     sim = run_simulation(cfg, progress=False, log=lambda *a: None)
     assert est["evaluations"] == sum(r.nevaluations for r in sim.bands.values())
     assert est["nsamp"] == 50 and est["memory_total"] > 0
+
+
+def test_measured_rate_times_the_configurations_operator():
+    """measure_rate times the first band's H at its central sub-frequency over the first
+    samples of the configuration's pointing: its evaluation count is that operator's,
+    and the rates are finite and positive (no timing is asserted)."""
+    from qubic_cl.instrument.bands import SubBands
+    from qubic_cl.instrument.instrument import QubicInstrument
+    from qubic_cl.simulation.throughput import measure_rate
+    cfg = small_config()
+    r = measure_rate(cfg, evaluations=1e9, repeat=1)
+    assert r["nsamp"] == 50                                  # all the pointing has
+    inst = QubicInstrument.from_config(cfg, cfg.bands.bands[0])
+    sb = SubBands.from_config(cfg, cfg.bands.bands[0])
+    per_sample = int(inst.peaks(sb.nu[len(sb.nu) // 2], cfg.nside).counts.sum())
+    assert r["evaluations"] == 50 * per_sample
+    assert np.isfinite(r["H"]) and r["H"] > 0 and np.isfinite(r["HT"]) and r["HT"] > 0
+    assert measure_rate(cfg, evaluations=1.0, repeat=1)["nsamp"] == 50   # at least 99
