@@ -338,6 +338,45 @@ def _spectra(args):
     return 0
 
 
+def _monte_carlo_plan(cfg, nrecs, out) -> int:
+    """``--dry-run`` of the Monte-Carlo commands: for each nrec, the realisations already
+    in ``out`` and those to compute, the batch size, the memory of one realisation and
+    the cost of a PCG iteration at the rates of H and Hᵀ timed now; nothing is written."""
+    import copy
+
+    from .config import ConfigError
+    from .mapmaking.pipeline import batch_size, estimate_memory
+    from .simulation import estimate
+    from .simulation.throughput import measure_rate
+    nreal, m = cfg.analysis.nreal, cfg.mapmaking
+    rate = measure_rate(cfg)
+    print(f"H and Hᵀ timed now on {rate['device']}: {rate['H'] / 1e6:.0f} and "
+          f"{rate['HT'] / 1e6:.0f} M peak evaluations/s ({rate['seconds']:.1f} s)")
+    for nrec in nrecs:
+        c = copy.deepcopy(cfg)
+        c.bands.nrec = nrec
+        try:
+            c.validate()
+        except ConfigError as e:
+            raise _UserError(f"nrec = {nrec}: {e}") from None
+        est = estimate(c)
+        folder = out / f"noise_nrec{nrec}"
+        done = sum((folder / f"noise_{k:04d}.npz").is_file() for k in range(nreal))
+        k = batch_size(c, est["nsamp"])
+        need = est["memory_total"] + sum(estimate_memory(c, est["nsamp"]).values())
+        evals = est["evaluations"] * (m.nsub_out or c.bands.nsub) / c.bands.nsub
+        it = evals / rate["H"] + evals / rate["HT"]
+        todo = (f"{nreal - done} to compute, {min(k, nreal - done)} solved together "
+                f"(mapmaking.batch = {m.batch})" if done < nreal else "nothing to compute")
+        print(f"nrec {nrec}: {nreal} noise realisations, {done} already in {folder}, "
+              f"{todo}; ~{_fmt_bytes(need)} per realisation; a PCG "
+              f"iteration ≤ {it:.1f} s per realisation (one at a time at the measured rates; "
+              f"a batch shares each kernel pass and costs less), to mc_tol {m.mc_tol:g}, at "
+              f"most {m.maxiter} iterations")
+    print("nothing written (--dry-run)")
+    return 0
+
+
 @_user_errors
 def _forecast(args):
     """The four-case chain (``forecast``) or one case (``fit --case N``)."""
@@ -351,6 +390,12 @@ def _forecast(args):
           f" pointings, {cfg.analysis.nreal} noise realisations, covariance "
           f"'{cfg.analysis.covariance}' -> {out}")
     _check_realisation_memory(args, cfg, cfg.analysis.nrec_spectral_imaging)
+    if args.dry_run:
+        from .analysis.cases import case_config
+        from .analysis.forecast import check_covariance
+        nrecs = sorted({case_config(cfg, CASES[c]).bands.nrec for c in cases})
+        check_covariance(cfg, cases)                 # what the run refuses, refused now
+        return _monte_carlo_plan(cfg, nrecs, out)
     results = run_forecast(cfg, cases, out, progress=not args.quiet)
     print("sigma(r):")
     for c, f in results.items():
@@ -371,6 +416,8 @@ def _noise(args):
     cfg = _config(args)
     out = Path(cfg.output) / "forecast"
     _check_realisation_memory(args, cfg, max(args.nrec))
+    if args.dry_run:
+        return _monte_carlo_plan(cfg, sorted(set(args.nrec)), out)
     res = noise_characterisation(cfg, args.nrec, out, progress=not args.quiet)
     _print_written([f for r in res.values() for f in r["files"]])
     return 0
@@ -386,6 +433,8 @@ _HELP = {
              "pointing, 4998 samples, nsub 6 per band, fraction 1, coverage cut 0.15, PCG 100 "
              "iterations, 3 years)",
     "memory": "run even when the memory estimate exceeds the memory available",
+    "mc_dry_run": "print the Monte-Carlo's plan (realisations done and to do, batch size, "
+                  "memory, H and Hᵀ timed on this machine) and stop",
 }
 
 
@@ -457,6 +506,7 @@ def main(argv=None) -> int:
         f = sub.add_parser(name, help=helptext)
         _common(f, "output root (default: the config's 'output')", small=True)
         f.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
+        f.add_argument("--dry-run", action="store_true", help=_HELP["mc_dry_run"])
         if name == "fit":
             f.add_argument("--case", type=int, help="1, 2, 3 or 4 (default: all four)")
     nz = sub.add_parser("noise", help="noise C(theta) and sub-band correlations (Monte-Carlo)")
@@ -464,6 +514,7 @@ def main(argv=None) -> int:
     nz.add_argument("--nrec", type=int, nargs="+", default=[2, 3, 4, 5],
                     help="maps per band to study (default 2 3 4 5)")
     nz.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
+    nz.add_argument("--dry-run", action="store_true", help=_HELP["mc_dry_run"])
     args = ap.parse_args(argv)
     comm = parallel.world()
     if comm.size == 1:

@@ -151,3 +151,27 @@ def test_run_then_spectra(tmp_path, capsys):
     assert np.allclose(np.diff(ell), 10) and 15 <= ell[0] < 25
     assert main(["spectra", "--out", str(tmp_path / "nothing")]) == 2
     assert "run qubic-cl reconstruct first" in capsys.readouterr().err
+
+
+def test_monte_carlo_dry_run_plans_and_writes_nothing(tmp_path, capsys):
+    """noise / forecast --dry-run: the realisations done and to do per nrec, the batch,
+    the memory and H, Hᵀ timed on this device; no folder is created."""
+    out = tmp_path / "mc"
+    assert main(["noise", "--small", "--nrec", "1", "2", "--out", str(out), "--dry-run",
+                 "--set", "mapmaking.batch=4"]) == 0
+    text = capsys.readouterr().out
+    assert "H and Hᵀ timed now on" in text and "nothing written (--dry-run)" in text
+    for nrec in (1, 2):
+        assert (f"nrec {nrec}: 16 noise realisations, 0 already in "
+                f"{out / 'forecast' / f'noise_nrec{nrec}'}, 16 to compute, 4 solved together"
+                in text)
+    assert not out.exists()
+    assert main(["fit", "--small", "--case", "4", "--out", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "nrec 2: 16 noise realisations" in text and "nrec 1:" not in text
+    assert not out.exists()
+    # what the run would refuse before any work, the dry-run refuses too
+    assert main(["fit", "--small", "--case", "4", "--out", str(out), "--dry-run", "--set",
+                 'analysis.covariance="mc"']) == 2
+    assert "rank ≤ 15, never positive definite" in capsys.readouterr().err
+    assert not out.exists()
