@@ -21,27 +21,15 @@ sizes. No timed assertions.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
 from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquisition, sub_bands
 from qubic_cl.operators.invn import InvN
 from qubic_cl.scanning import sweeping_pointing
+from qubic_cl.simulation.throughput import best_time
 
 NSIDE = 256
-
-
-def best_time(f, repeat):
-    q = get_device().queue
-    times = []
-    for _ in range(repeat):
-        q.finish()
-        t = time.perf_counter()
-        f()
-        q.finish()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def pointing(kind, nsamp):
@@ -78,8 +66,9 @@ def time_single(H, N, repeat):
         N.apply_device(H.forward_device(m, tod), ntod)
         H.transpose_device(ntod)
 
-    return (best_time(lambda: H.forward_device(m, tod), repeat),
-            best_time(lambda: H.transpose_device(y), repeat), best_time(chain, repeat))
+    return (best_time(lambda: H.forward_device(m, tod), repeat, warmup=False),
+            best_time(lambda: H.transpose_device(y), repeat, warmup=False),
+            best_time(chain, repeat, warmup=False))
 
 
 def time_batch(H, N, k, repeat):
@@ -94,9 +83,9 @@ def time_batch(H, N, k, repeat):
         N.apply_device_batch(H.forward_device_batch(m, k, tod), k, ntod)
         out[:] = [H.transpose_device_batch(ntod, k)]
 
-    tf = best_time(lambda: H.forward_device_batch(m, k, tod), repeat)
-    tt = best_time(lambda: H.transpose_device_batch(y, k), repeat)
-    tc = best_time(chain, repeat)
+    tf = best_time(lambda: H.forward_device_batch(m, k, tod), repeat, warmup=False)
+    tt = best_time(lambda: H.transpose_device_batch(y, k), repeat, warmup=False)
+    tc = best_time(chain, repeat, warmup=False)
     geometry = device_bytes(*H._buf.values(), N._coef, N._expo)
     # k = 1 runs the single-RHS Hᵀ, whose partial maps are _partials
     partials = H._partials_batch if k > 1 else H._partials

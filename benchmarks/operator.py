@@ -29,6 +29,7 @@ from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquis
 from qubic_cl.operators.acquisition import Acquisition
 from qubic_cl.operators.reference import reference_matrix
 from qubic_cl.scanning import repeat_pointing, sweeping_pointing
+from qubic_cl.simulation.throughput import best_time, operator_rates
 
 NSIDE = 256
 
@@ -52,28 +53,6 @@ def operator(nsamp, fraction, nsub, dtype, strategy="random", grouping=True):
         return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype, grouping=grouping)
     return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype,
                                      grouping=grouping)
-
-
-def best_time(f, repeat):
-    f()                                   # warm-up: builds, first launch
-    get_device().queue.finish()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        get_device().queue.finish()
-        times.append(time.perf_counter() - t)
-    return min(times)
-
-
-def time_operator(H, repeat):
-    rng = np.random.default_rng(0)
-    m = H.maps_to_device(rng.normal(size=H.shapein))
-    y = H.tod_to_device(rng.normal(size=H.shapeout))
-    tod = H.forward_device(m)
-    tf = best_time(lambda: H.forward_device(m, tod), repeat)
-    tt = best_time(lambda: H.transpose_device(y), repeat)
-    return H.nevaluations / tf, H.nevaluations / tt
 
 
 def csr_baseline(nsamp, interleaved):
@@ -137,7 +116,7 @@ def main():
             for nsub in (1, 4):
                 for dtype in (np.float32, np.float64):
                     H = operator(nsamp, fraction, nsub, dtype)
-                    f, t = time_operator(H, 2 if nsamp > 1000 else 3)
+                    f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
                     print(f"{nsamp:>6} {fraction:>5} {nsub:>4} {np.dtype(dtype).name:>7} "
                           f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
                           f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
@@ -155,7 +134,7 @@ def main():
         for dtype in (np.float32, np.float64):
             for label, strategy, grouping in rows:
                 H = operator(nsamp, 0.99, 1, dtype, strategy, grouping)
-                f, t = time_operator(H, 2 if nsamp > 1000 else 3)
+                f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
                 if strategy == "random":
                     rand = (f, t)
                 print(f"{label:>10} {H.nsamp:>6} {np.dtype(dtype).name:>7} "

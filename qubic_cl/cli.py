@@ -154,6 +154,16 @@ def _check_realisation_memory(args, cfg, nrec: int):
     _check_memory(args, need, f"one realisation (nrec {nrec})")
 
 
+def _pcg_iteration_seconds(cfg, est: dict, rate: dict | None = None) -> float:
+    """Seconds of one PCG iteration of one system (an H and an Hᵀ over the
+    reconstruction's sub-frequencies): at the rates ``rate`` measured by
+    ``simulation.throughput.measure_rate``, or without them at ``est``'s nominal one."""
+    evals = est["evaluations"] * (cfg.mapmaking.nsub_out or cfg.bands.nsub) / cfg.bands.nsub
+    if rate is None:
+        return 2 * evals / est["rate"]
+    return evals / rate["H"] + evals / rate["HT"]
+
+
 def _simulate_steps(args, then_reconstruct: bool = False):
     """simulate: 0 when done (or after --dry-run)."""
     from . import folders
@@ -185,11 +195,8 @@ def _simulate_steps(args, then_reconstruct: bool = False):
         from .mapmaking.pipeline import estimate_memory
         rec_mem = sum(estimate_memory(cfg, est["nsamp"]).values())
         m = cfg.mapmaking
-        evals = est["evaluations"] * (m.nsub_out or cfg.bands.nsub) / cfg.bands.nsub
-        if rate is None:
-            it, how = 2 * evals / est["rate"], "H and Hᵀ at the nominal rate"
-        else:
-            it, how = evals / rate["H"] + evals / rate["HT"], "H and Hᵀ at the measured rates"
+        it = _pcg_iteration_seconds(cfg, est, rate)
+        how = f"H and Hᵀ at the {'nominal rate' if rate is None else 'measured rates'}"
         print(f"reconstruction memory ~{_fmt_bytes(rec_mem)}; PCG ~{it:.0f} s per iteration "
               f"({how}; a batch of k realisations costs less per realisation), at most "
               f"{m.maxiter} iterations: ≤ {it * m.maxiter / 3600:.1f} h")
@@ -364,8 +371,7 @@ def _monte_carlo_plan(cfg, nrecs, out) -> int:
         done = sum((folder / f"noise_{k:04d}.npz").is_file() for k in range(nreal))
         k = batch_size(c, est["nsamp"])
         need = est["memory_total"] + sum(estimate_memory(c, est["nsamp"]).values())
-        evals = est["evaluations"] * (m.nsub_out or c.bands.nsub) / c.bands.nsub
-        it = evals / rate["H"] + evals / rate["HT"]
+        it = _pcg_iteration_seconds(c, est, rate)
         todo = (f"{nreal - done} to compute, {min(k, nreal - done)} solved together "
                 f"(mapmaking.batch = {m.batch})" if done < nreal else "nothing to compute")
         print(f"nrec {nrec}: {nreal} noise realisations, {done} already in {folder}, "

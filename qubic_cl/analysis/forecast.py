@@ -85,13 +85,12 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         # no progress bars; a PCG line now and then (a full-scale solve takes minutes)
         _, rec = simulate_and_reconstruct(c, heartbeat=lambda line: log(
             f"  sky reconstruction ({path.name}), {line.strip()}"))
-        residual = float(rec.history[-1]["residual"]) if rec.history else np.nan
         save_npz(path, maps=rec.maps, true_maps=rec.true_maps, nus=rec.nus, fwhm=rec.fwhm,
                  bands=rec.bands, seenpix=rec.seenpix, coverage=rec.coverage,
-                 niter=rec.niter, converged=rec.converged, residual=residual,
+                 niter=rec.niter, converged=rec.converged, residual=rec.final_residual,
                  tol=c.mapmaking.tol)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
-            f"‖r‖/‖b‖ = {residual:.2e} (tol {c.mapmaking.tol:.0e}, "
+            f"‖r‖/‖b‖ = {rec.final_residual:.2e} (tol {c.mapmaking.tol:.0e}, "
             f"{'converged' if rec.converged else 'NOT converged: stopped at mapmaking.maxiter'}"
             f"), {time.perf_counter() - t:.0f} s")
     else:

@@ -42,7 +42,8 @@ from ..io import InputFileError, load_npz, read_json
 from ..mapmaking.deflation import Recycler
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
-           "load_realizations", "noise_maps", "check_output_folder", "pcg_summary"]
+           "load_realizations", "noise_maps", "check_output_folder", "pcg_summary",
+           "pcg_text"]
 
 
 def realization_seeds(seed: int, k: int) -> tuple:
@@ -178,10 +179,9 @@ def _save_realization(path, c, rec):
     """One realisation's file: its maps and seeds, and how far its PCG went (niter,
     converged, the final relative residual ‖r‖/‖b‖ and the tolerance asked)."""
     from ..io import save_npz
-    residual = float(rec.history[-1]["residual"]) if rec.history else np.nan
     save_npz(path, maps=rec.maps.astype(np.float32), seenpix=rec.seenpix, nus=rec.nus,
              fwhm=rec.fwhm, seed_noise=c.noise.seed, seed_planck=c.mapmaking.seed_planck,
-             niter=rec.niter, converged=rec.converged, residual=residual,
+             niter=rec.niter, converged=rec.converged, residual=rec.final_residual,
              tol=c.mapmaking.tol)
 
 
@@ -231,16 +231,23 @@ def pcg_summary(data: dict) -> dict:
             "not_converged": [int(k) for k in np.flatnonzero(~data["converged"])]}
 
 
+def pcg_text(summary: dict) -> str:
+    """:func:`pcg_summary` in words: '35–41 iterations, final ‖r‖/‖b‖ ≤ 9.83e-05
+    (tol 1e-04)', then '; WARNING: 2 did not reach the tolerance (realisations 0, 1)'
+    when some stopped at maxiter."""
+    bad, res = summary["not_converged"], summary["residual_max"]
+    return (f"{summary['niter_min']}–{summary['niter_max']} iterations"
+            + (f", final ‖r‖/‖b‖ ≤ {res:.2e} (tol {summary['tol']:.0e})" if res is not None
+               else "")
+            + (f"; WARNING: {len(bad)} did not reach the tolerance (realisations "
+               f"{', '.join(map(str, bad[:10]))}{', ...' if len(bad) > 10 else ''})"
+               if bad else ""))
+
+
 def _log_pcg(summary: dict, log) -> None:
-    bad = summary["not_converged"]
-    res = summary["residual_max"]
-    log(f"  PCG of the {summary['nreal']} realisations: {summary['niter_min']}–"
-        f"{summary['niter_max']} iterations"
-        + (f", final ‖r‖/‖b‖ ≤ {res:.2e} (tol {summary['tol']:.0e})" if res is not None
-           else "")
-        + (f"; WARNING: {len(bad)} did not reach the tolerance (realisations "
-           f"{', '.join(map(str, bad[:10]))}{', ...' if len(bad) > 10 else ''}); a larger "
-           "mapmaking.maxiter needs a new output folder" if bad else ""))
+    log(f"  PCG of the {summary['nreal']} realisations: {pcg_text(summary)}"
+        + ("; a larger mapmaking.maxiter needs a new output folder"
+           if summary["not_converged"] else ""))
 
 
 def noise_maps(cfg, nrec: int, out, progress: bool = True, log=print) -> dict:

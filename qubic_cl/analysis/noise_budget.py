@@ -403,12 +403,8 @@ def budget_markdown(budget: dict, reference: dict | None = None) -> str:
         f"{pt['pixel_side_arcmin']:.4g} arcmin.", "",
     ]
     if B.get("pcg"):
-        g = B["pcg"]
-        lines += [f"PCG of the noise maps: {g['niter_min']}–{g['niter_max']} iterations"
-                  + (f", final ‖r‖/‖b‖ ≤ {g['residual_max']:.2e} (tol {g['tol']:.0e})"
-                     if g["residual_max"] is not None else "")
-                  + (f"; {len(g['not_converged'])} realisation(s) did not reach the "
-                     "tolerance" if g["not_converged"] else "") + ".", ""]
+        from .montecarlo import pcg_text
+        lines += [f"PCG of the noise maps: {pcg_text(B['pcg'])}.", ""]
     lines += [
         "## Detectors: NEP → σ → NET → ideal depth", "",
         "Per band, mean [min, max] over the detectors. NEP_tot = √(NEP_det² + NEP_pho²); "

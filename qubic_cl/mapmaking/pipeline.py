@@ -100,6 +100,11 @@ class Reconstruction:
     residuals: np.ndarray | None = None
     timings: dict = field(default_factory=dict)
 
+    @property
+    def final_residual(self) -> float:
+        """‖r‖/‖b‖ after the last PCG iteration (NaN when no iteration was recorded)."""
+        return float(self.history[-1]["residual"]) if self.history else float("nan")
+
     def residual_rms(self) -> np.ndarray | None:
         """(nmaps, 3) RMS of the residuals on the patch [µK_CMB], or None without
         residuals."""

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-__all__ = ["measure_rate"]
+__all__ = ["best_time", "measure_rate", "operator_rates"]
 
 
 def measure_rate(cfg, evaluations: float = 1.5e7, repeat: int = 3) -> dict:
@@ -45,25 +45,35 @@ def measure_rate(cfg, evaluations: float = 1.5e7, repeat: int = 3) -> dict:
         p = Pointing.from_rotations(p.galactic_to_instrument()[:n], p.angle_hwp[:n],
                                     period=p.period)
     H = Acquisition(inst, p, cfg.nside, [sb.nu[j]], [sb.dnu[j]], dtype=cfg.precision)
-    dev = get_device()
+    rate_h, rate_ht = operator_rates(H, repeat)
+    return {"H": rate_h, "HT": rate_ht, "evaluations": int(H.nevaluations), "nsamp": n,
+            "seconds": time.perf_counter() - t0, "device": get_device().name}
+
+
+def best_time(f, repeat: int = 3, warmup: bool = True) -> float:
+    """Best wall time [s] of ``repeat`` calls of ``f``, each waited for on the device's
+    queue; with ``warmup`` one untimed call first (kernel builds, first launch)."""
+    from ..device import get_device
+    q = get_device().queue
+    if warmup:
+        f()
+    times = []
+    for _ in range(repeat):
+        q.finish()
+        t = time.perf_counter()
+        f()
+        q.finish()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def operator_rates(H, repeat: int = 3) -> tuple[float, float]:
+    """(H, Hᵀ) peak evaluations per second of the acquisition ``H`` applied on the device
+    to random maps / TOD (:func:`best_time`, one warm-up each)."""
     rng = np.random.default_rng(0)
     m = H.maps_to_device(rng.normal(size=H.shapein))
     y = H.tod_to_device(rng.normal(size=H.shapeout))
     tod = H.forward_device(m)
-
-    def best(f):
-        f()
-        dev.queue.finish()
-        times = []
-        for _ in range(repeat):
-            t = time.perf_counter()
-            f()
-            dev.queue.finish()
-            times.append(time.perf_counter() - t)
-        return min(times)
-
-    tf = best(lambda: H.forward_device(m, tod))
-    tt = best(lambda: H.transpose_device(y))
-    ev = H.nevaluations
-    return {"H": ev / tf, "HT": ev / tt, "evaluations": int(ev), "nsamp": n,
-            "seconds": time.perf_counter() - t0, "device": dev.name}
+    tf = best_time(lambda: H.forward_device(m, tod), repeat)
+    tt = best_time(lambda: H.transpose_device(y), repeat)
+    return H.nevaluations / tf, H.nevaluations / tt
