@@ -291,6 +291,8 @@ class AnalysisConfig:
                                   # the data vectors) | mc: MC noise + sample variance |
                                   # paper: the reference's (fsky 0.015, pinv); COVARIANCES
     noise_covariance: str = "full"   # full | ell | diag (parts of the MC noise covariance kept)
+    hartlap: bool = False         # mc only: scale C⁻¹ by (nreal - n - 2)/(nreal - 1), the
+                                  # Hartlap factor that debiases the inverse of a MC covariance
     sample_variance: bool = True
     fsky: float = 0.0             # sample-variance f_sky; 0: measured on the apodised mask
                                   # (0.015: paper); ignored by covariance = "paper" (0.015)
@@ -323,6 +325,13 @@ class AnalysisConfig:
                  f"must be one of {COVARIANCES}", self.covariance)
         _require(self.noise_covariance in NOISE_COVARIANCES, f"{p}.noise_covariance",
                  f"must be one of {NOISE_COVARIANCES}", self.noise_covariance)
+        _require(isinstance(self.hartlap, bool), f"{p}.hartlap", "must be true or false",
+                 self.hartlap)
+        _require(not self.hartlap or (self.covariance == "mc"
+                                      and self.noise_covariance == "full"),
+                 f"{p}.hartlap", "needs analysis.covariance = 'mc' with noise_covariance = "
+                 "'full' (it debiases the inverse of a full Monte-Carlo covariance; 'knox' is "
+                 "analytic, 'paper' is the reference's recipe as it is)", self.hartlap)
         _require(0 <= self.fsky <= 1, f"{p}.fsky", "must be in [0, 1] (0: measured)",
                  self.fsky)
         _require(isinstance(self.nwalkers, int) and self.nwalkers >= 6, f"{p}.nwalkers",

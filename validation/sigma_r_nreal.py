@@ -13,7 +13,8 @@ covariance ∈ ``--methods`` (paper, mc, knox; see ``qubic_cl.analysis.covmat``)
   and standard deviation over the subsets; none when n > N/2).
 
 σ(r) is the Fisher σ of the likelihood (the same inverse covariance the emcee posterior
-uses, marginalised over the case's free parameters); ``--mcmc`` adds the emcee posterior
+uses, marginalised over the case's free parameters); for ``mc`` the table and figure add
+it with C⁻¹ scaled by the Hartlap factor (``analysis.hartlap``); ``--mcmc`` adds the emcee posterior
 standard deviation on the nested subsets (``analysis.nsteps`` etc.; slow). A covariance
 that cannot be used (``mc`` not positive definite with too few realisations) is reported
 as such, not dropped silently.
@@ -43,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from qubic_cl.analysis.cases import CASES, PAPER_SIGMA_R, case_config
+from qubic_cl.analysis.covmat import hartlap_factor
 from qubic_cl.analysis.fisher_matrix import fisher
 from qubic_cl.analysis.forecast import case_likelihood
 from qubic_cl.io import load_npz, save_text
@@ -128,10 +130,21 @@ def _fmt(x, digits=4):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
+def hartlap_sigma(row) -> float | None:
+    """The nested Fisher σ(r) of an ``mc`` row with C⁻¹ scaled by the Hartlap factor
+    (what ``analysis.hartlap = true`` gives: the Fisher matrix scales by the factor, so σ
+    by 1/√factor); None for the other methods, a missing σ or n_real ≤ n + 2."""
+    nz = row["nested"]
+    if row["method"] != "mc" or nz["fisher"] is None or nz["n"] is None \
+            or row["nreal"] <= nz["n"] + 2:
+        return None
+    return nz["fisher"] / np.sqrt(hartlap_factor(row["nreal"], nz["n"]))
+
+
 def table(res) -> str:
-    lines = ["| case | n_real | covariance | σ(r) nested (Fisher) | σ(r) nested (MCMC) | "
-             "disjoint mean ± std (subsets) | rank / size |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| case | n_real | covariance | σ(r) nested (Fisher) | × Hartlap | "
+             "σ(r) nested (MCMC) | disjoint mean ± std (subsets) | rank / size |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         nz = r["nested"]
         dis = ("-" if r["blocks_mean"] is None else
@@ -139,7 +152,7 @@ def table(res) -> str:
         f = _fmt(nz["fisher"]) if nz["error"] is None else f"n/a: {nz['error'][:60]}"
         rank = "-" if nz["rank"] is None else f"{nz['rank']} / {nz['n']}"
         lines.append(f"| {r['case']} | {r['nreal']} | {r['method']} | {f} | "
-                     f"{_fmt(nz['mcmc'])} | {dis} | {rank} |")
+                     f"{_fmt(hartlap_sigma(r))} | {_fmt(nz['mcmc'])} | {dis} | {rank} |")
     return "\n".join(lines)
 
 
@@ -161,7 +174,11 @@ def figure(res, path: Path):
                             [r["blocks_mean"] for r in d], [r["blocks_std"] for r in d],
                             fmt="s", ms=3, color=line.get_color(), alpha=0.6,
                             label=f"{method} (disjoint mean ± std)")
-        ax.axhline(res["paper_sigma_r"][number], color="k", ls=":", label="paper")
+            h = [(r["nreal"], hartlap_sigma(r)) for r in rows if hartlap_sigma(r) is not None]
+            if h:
+                ax.plot(*zip(*h), "^--", color=line.get_color(), alpha=0.8,
+                        label=f"{method} × Hartlap (nested)")
+        ax.axhline(PAPER_SIGMA_R[number], color="k", ls=":", label="paper")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("n_real (realisations behind data and covariance)")

@@ -31,7 +31,11 @@ likelihood and the Fisher σ):
 * ``mc``: the same Monte-Carlo covariance, with the sample-variance f_sky a parameter
   (default the measured one), applied through its Cholesky factor and refused (ValueError
   saying why) when not positive definite, e.g. rank deficient: it needs n_real ≫ the
-  vector size (or the ``ell``/``diag`` noise modes).
+  vector size (or the ``ell``/``diag`` noise modes). Its inverse is biased high like the
+  paper's, so σ(r) low by √((n_real − 1)/(n_real − n − 2)); ``analysis.hartlap`` scales
+  C⁻¹ by :func:`hartlap_factor` (Hartlap et al. 2007), which removes that bias when the
+  Monte-Carlo noise dominates C (the analytic sample-variance part needs no correction,
+  so with a large sample variance the factor over-corrects: σ(r) is then conservative).
 * ``knox``: the analytic Gaussian covariance of the cross-spectra,
   Cov = [C^{ac} C^{bd} + C^{ad} C^{bc}] / ((2ℓ + 1) f_sky Δℓ), with C = signal + mean
   Monte-Carlo noise spectra (all cross-noise terms, so the sub-band noise correlations
@@ -56,7 +60,8 @@ import scipy.linalg
 from .spectra import effective_fsky, full_from_upper, upper_triangle
 
 __all__ = ["INVERSES", "PAPER_FSKY", "PINV_RCOND", "InverseCovariance", "as_inverse",
-           "check_sizes", "cholesky", "covariance", "data_vector", "noise_covariance",
+           "check_sizes", "cholesky", "covariance", "data_vector", "hartlap_factor",
+           "noise_covariance",
            "positive_spectra", "sample_variance_covariance", "spectra_covariance"]
 
 #: f_sky of the sample variance in the paper: its code hard-codes 0.015 in the
@@ -69,6 +74,20 @@ PINV_RCOND = 1e-15
 
 #: the inverse each ``analysis.covariance`` is applied through (:class:`InverseCovariance`)
 INVERSES = {"mc": "cholesky", "knox": "cholesky", "paper": "pinv"}
+
+
+def hartlap_factor(nreal: int, n: int) -> float:
+    """(n_real − n − 2) / (n_real − 1): with Ĉ the ``np.cov`` of n_real independent Gaussian
+    vectors of size n, E[Ĉ⁻¹] = C⁻¹ / this factor (Hartlap, Simon & Schneider 2007, A&A 464,
+    399, eq. 17), so factor × Ĉ⁻¹ is an unbiased estimate of C⁻¹ and the Fisher σ of a
+    parameter grows by 1/√factor. ValueError unless n_real > n + 2 (below, E[Ĉ⁻¹] does not
+    exist)."""
+    nreal, n = int(nreal), int(n)
+    if n < 1 or nreal <= n + 2:
+        raise ValueError(f"analysis.hartlap: the Hartlap factor (n_real - n - 2)/(n_real - 1) "
+                         f"needs n_real > n + 2 = {n + 2} realisations for a vector of n = "
+                         f"{n} elements (got n_real = {nreal})")
+    return (nreal - n - 2) / (nreal - 1)
 
 
 def _flat_realisations(x, name) -> np.ndarray:
@@ -259,6 +278,8 @@ class InverseCovariance:
         C⁺ = ``np.linalg.pinv(cov)`` with its default cutoff (:data:`PINV_RCOND`), no
         symmetry or positive-definiteness check (only square and finite).
     nreal : realisations behind a Monte-Carlo ``cov`` (only for the Cholesky error advice).
+    scale : the inverse applied is scale × C⁻¹ (or scale × C⁺), e.g. the Hartlap factor
+        (:func:`hartlap_factor`); 1 by default. ``rank`` and ``negative`` do not depend on it.
 
     Attributes: ``cov`` (n, n), ``method``, ``n``, ``rank`` (n for Cholesky; for pinv the
     number of singular values kept, those > PINV_RCOND × the largest), ``negative`` (0 for
@@ -268,16 +289,22 @@ class InverseCovariance:
     per-bin map-map matrix is not positive definite), ``matrix`` (n, n) C⁻¹ or C⁺ [µK⁻⁴].
     """
 
-    def __init__(self, cov, method: str = "cholesky", nreal: int | None = None):
+    def __init__(self, cov, method: str = "cholesky", nreal: int | None = None,
+                 scale: float = 1.0):
         if method not in ("cholesky", "pinv"):
             raise ValueError(f"method: 'cholesky' or 'pinv' (got {method!r})")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale: must be a finite number > 0 (got {scale})")
         c = np.asarray(cov, float)
         self.cov, self.method, self.n = c, method, len(c) if c.ndim else 0
+        self.scale = float(scale)
         if method == "cholesky":
             L = cholesky(c, nreal=nreal)
             # L⁻¹ once (triangular solve against I): χ² = ‖r L⁻ᵀ‖² is then one matrix
             # product per call (per-call triangular solves are ~1000x slower threaded)
             self._w = scipy.linalg.solve_triangular(L, np.eye(len(L)), lower=True).T
+            if self.scale != 1.0:
+                self._w *= np.sqrt(self.scale)
             self.rank, self.negative = self.n, 0
             self._matrix = self._sym = None
             return
@@ -286,6 +313,8 @@ class InverseCovariance:
         if not np.all(np.isfinite(c)):
             raise ValueError("covariance: non-finite entries")
         self._matrix = np.linalg.pinv(c)                 # the reference: default rcond
+        if self.scale != 1.0:
+            self._matrix *= self.scale
         # its symmetric part, the bilinear form of the χ² (which sees only that part):
         # pinv of an ill-conditioned C is symmetric only to rounding, and J C⁺ Jᵀ then
         # was not (1.6 % between F_ab and F_ba for case 4 at full scale)

@@ -222,7 +222,13 @@ def _covariance(cfg, model, fid_full, sp, data, log=lambda *a: None):
     (cov (n, n) [µK⁴], ``InverseCovariance``, f_sky, number of eigenvalues raised for
     'knox'). The sample variance is that of the debiased data for 'mc' and 'paper', of the
     fiducial model for 'knox'; 'paper' uses f_sky = PAPER_FSKY whatever ``analysis.fsky``."""
-    from .covmat import INVERSES, PAPER_FSKY, InverseCovariance, spectra_covariance
+    from .covmat import (
+        INVERSES,
+        PAPER_FSKY,
+        InverseCovariance,
+        hartlap_factor,
+        spectra_covariance,
+    )
     a = cfg.analysis
     if a.covariance == "paper":
         if a.fsky and a.fsky != PAPER_FSKY:
@@ -240,8 +246,13 @@ def _covariance(cfg, model, fid_full, sp, data, log=lambda *a: None):
                                     float(sp["delta_ell"]), fsky, signal,
                                     noise_mode=a.noise_covariance)
     mc_full = a.covariance == "mc" and a.noise_covariance == "full"
-    icov = InverseCovariance(cov, INVERSES[a.covariance],
-                             nreal=len(sp["noise"]) if mc_full else None)
+    nreal = len(sp["noise"])
+    scale = hartlap_factor(nreal, cov.shape[0]) if a.hartlap else 1.0
+    icov = InverseCovariance(cov, INVERSES[a.covariance], nreal=nreal if mc_full else None,
+                             scale=scale)
+    if a.hartlap:
+        log(f"  C⁻¹ scaled by the Hartlap factor ({nreal} - {cov.shape[0]} - 2)/({nreal} - 1)"
+            f" = {scale:.4f} (analysis.hartlap)")
     return cov, icov, fsky, nclip
 
 
@@ -324,7 +335,8 @@ def _fit_case(cfg, case, sp, out, log, sky: dict | None = None) -> dict:
         "maps": [str(x) for x in sp["labels"]], "nspec": int(sp["signal"].shape[1]),
         "nbins": int(len(sp["ell_eff"])), "ell_eff": [float(x) for x in sp["ell_eff"]],
         "nreal": int(len(sp["signal"])), "covariance": a.covariance, "fsky": fsky,
-        "inverse": icov.method, "covariance_rank": icov.rank,
+        "inverse": icov.method, "inverse_scale": icov.scale, "hartlap": a.hartlap,
+        "covariance_rank": icov.rank,
         "covariance_negative_eigenvalues": icov.negative,
         "knox_eigenvalues_raised": nclip,
         "fiducial": {k: float(v) for k, v in fid.items()},
@@ -421,6 +433,11 @@ def check_covariance(cfg, cases):
         return
     for c in cases:
         nspec, nbins = data_vector_size(cfg, CASES[c])
+        if a.hartlap and a.nreal <= nspec * nbins + 2:
+            raise ValueError(
+                f"analysis.hartlap: case {c}'s data vector has {nspec * nbins} elements "
+                f"({nspec} spectra × {nbins} bins), so the Hartlap factor (n_real − n − 2)/"
+                f"(n_real − 1) needs analysis.nreal > {nspec * nbins + 2} (got {a.nreal})")
         if a.nreal - 1 < nspec * nbins:
             raise ValueError(
                 f"analysis.covariance = 'mc': case {c}'s data vector has {nspec * nbins} "
