@@ -278,11 +278,26 @@ def _fingerprint(cfg) -> dict:
     return json.loads(json.dumps(d))
 
 
+def _with_defaults(record: dict, defaults: dict) -> dict:
+    """``record`` with every key of ``defaults`` it lacks (recursively) set to its default:
+    a configuration key added by a later version defaults to the behaviour of the versions
+    before it, so a record written before the key existed used that default."""
+    out = dict(record)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = copy.deepcopy(v)
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
 def check_output_folder(cfg, out):
     """Make sure the folder ``out`` holds (parts of) a Monte-Carlo and forecast of this
-    simulation set-up (every key but ``analysis`` and ``output``), or nothing: records the
-    set-up in ``forecast_config.json`` on first use, ValueError naming the differing keys
-    when it holds another one."""
+    simulation set-up (every key but ``analysis``, ``output`` and :data:`SOLVER_KEYS`), or
+    nothing: records the set-up in ``forecast_config.json`` on first use, ValueError
+    naming the differing keys when it holds another one. A key missing from the record
+    (written by a version that did not have it) counts as its default value."""
+    from ..config import SimulationConfig
     from ..io import save_text
     out = Path(out)
     f = out / "forecast_config.json"
@@ -292,7 +307,7 @@ def check_output_folder(cfg, out):
         for (section, old), new in RENAMED.items():     # records of earlier versions
             if old in theirs.get(section, {}):
                 theirs[section][new] = theirs[section].pop(old)
-        theirs = _fingerprint(theirs)
+        theirs = _with_defaults(_fingerprint(theirs), _fingerprint(SimulationConfig()))
         if theirs != mine:
             diff = sorted(_diff_keys(theirs, mine))
             raise ValueError(f"{out} holds a forecast of another configuration (differs in "

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from qubic_cl.analysis.montecarlo import (
+    check_output_folder,
     load_realizations,
     noise_config,
     pcg_summary,
@@ -99,3 +100,29 @@ def test_quiet_monte_carlo_logs_a_pcg_heartbeat(tmp_path, monkeypatch):
     assert len(beats) == niter and niter > 1
     assert beats[0].startswith("  realisations 0-1, PCG x2: iteration 1 of at most ")
     assert "residual" in beats[0]
+
+
+def test_folder_record_of_an_earlier_version_without_a_key(tmp_path):
+    """forecast_config.json written by a version that lacked a key (here two, one a whole
+    table's entry): the key counts as its default, so the folder is continued with the
+    default and refused, naming the key, with another value; solver keys never count."""
+    import json
+    out = tmp_path / "f"
+    cfg = SimulationConfig()
+    check_output_folder(cfg, out)
+    rec = out / "forecast_config.json"
+    old = json.loads(rec.read_text())
+    del old["mapmaking"]["bandpass_correction"], old["noise"]["fknee"]
+    rec.write_text(json.dumps(old))
+    check_output_folder(SimulationConfig(), out)                 # the defaults: same set-up
+    other = SimulationConfig()
+    other.mapmaking.batch = 3                                    # a solver key
+    check_output_folder(other, out)
+    other.mapmaking.bandpass_correction = False
+    with pytest.raises(ValueError, match=r"another configuration.*mapmaking\."
+                                         r"bandpass_correction"):
+        check_output_folder(other, out)
+    other = SimulationConfig()
+    other.noise.fknee = 0.1
+    with pytest.raises(ValueError, match=r"another configuration.*noise\.fknee"):
+        check_output_folder(other, out)
