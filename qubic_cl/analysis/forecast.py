@@ -73,7 +73,10 @@ RECOMPUTE = "delete it and run the same command again to recompute it"
 
 
 def _sky_reconstruction(cfg, case, out, log) -> dict:
-    """Noiseless reconstruction of the case's sky (cached)."""
+    """Noiseless reconstruction of the case's sky (cached). Its PCG is checkpointed in
+    ``out/.pcg_<name>.npz`` (removed once the file is written), so a killed forecast
+    resumes the solve where it stopped: at full scale it takes 7–14 min on a quiet 2-core
+    machine, and up to an hour on a slow one."""
     from ..end_to_end import simulate_and_reconstruct
     from ..io import save_npz
     c = case_config(cfg, case)
@@ -82,13 +85,18 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         c.noise.enabled = False
         c.mapmaking.planck_noise = False
         t = time.perf_counter()
+        ckpt = out / f".pcg_{path.stem}.npz"
+        if parallel.is_file(ckpt):
+            log(f"  sky reconstruction ({path.name}): resuming its PCG from {ckpt.name}")
         # no progress bars; a PCG line now and then (a full-scale solve takes minutes)
-        _, rec = simulate_and_reconstruct(c, heartbeat=lambda line: log(
+        _, rec = simulate_and_reconstruct(c, checkpoint=ckpt, heartbeat=lambda line: log(
             f"  sky reconstruction ({path.name}), {line.strip()}"))
         save_npz(path, maps=rec.maps, true_maps=rec.true_maps, nus=rec.nus, fwhm=rec.fwhm,
                  bands=rec.bands, seenpix=rec.seenpix, coverage=rec.coverage,
                  niter=rec.niter, converged=rec.converged, residual=rec.final_residual,
                  tol=c.mapmaking.tol)
+        if parallel.current().is_root:
+            ckpt.unlink(missing_ok=True)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
             f"‖r‖/‖b‖ = {rec.final_residual:.2e} (tol {c.mapmaking.tol:.0e}, "
             f"{'converged' if rec.converged else 'NOT converged: stopped at mapmaking.maxiter'}"

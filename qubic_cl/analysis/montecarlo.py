@@ -10,8 +10,9 @@ Under MPI the ranks form groups of ``mapmaking.group_size`` (0: one group of all
 ranks), as TOAST's process groups: the batches of missing realisations go round-robin
 to the groups, each group solves its own with the detectors split over its ranks, and
 its root writes their files. A job restarted with another number of ranks continues
-from the files (an interrupted batch resumes from its PCG checkpoint when the batches
-come out the same).
+from the files (an interrupted batch, or a realisation solved alone without deflation,
+resumes from its PCG checkpoint ``.pcg_batch_<first>_<last>.npz`` / ``.pcg_<k>.npz``
+when the batches come out the same).
 
 Solver (``mapmaking``): ``batch`` realisations are solved together (one batched operator
 pass per PCG iteration), and with ``deflation = k > 0`` every realisation but 0 is
@@ -144,14 +145,17 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         beat = None if progress else _heartbeat(log, chunk)
         with parallel.using(group):                # its root writes its files
             if len(chunk) == 1:
-                recs = [simulate_and_reconstruct(cfgs[0], recycle=recycle, comm=group,
-                                                 heartbeat=beat)[1]]
+                # checkpointed as a batch is, but not with deflation: a solve that may
+                # still record the Krylov space cannot resume (its first iterations are gone)
+                ckpt = None if recycle is not None else out / f".pcg_{chunk[0]:04d}.npz"
+                recs = [simulate_and_reconstruct(cfgs[0], checkpoint=ckpt, recycle=recycle,
+                                                 comm=group, heartbeat=beat)[1]]
             else:
                 ckpt = out / f".pcg_batch_{chunk[0]:04d}_{chunk[-1]:04d}.npz"
                 recs = simulate_and_reconstruct_batch(cfgs, checkpoint=ckpt, recycle=recycle,
                                                       comm=group, heartbeat=beat)
-                if group.is_root:
-                    ckpt.unlink(missing_ok=True)
+            if ckpt is not None and group.is_root:
+                ckpt.unlink(missing_ok=True)
             for k, c, rec in zip(chunk, cfgs, recs):
                 _save_realization(paths[k], c, rec)
         bar.update(len(chunk))

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import InputFileError
+from .heartbeat import resumed_at
 
 __all__ = ["pcg", "PCGResult", "load_checkpoint", "rhs_fingerprint", "pack_histories",
            "unpack_histories"]
@@ -202,6 +203,7 @@ def pcg(A, b, M=None, x0=None, tol: float = 1e-8, maxiter: int = 300, callback=N
     t0 = time.perf_counter() - t_offset
     converged = False
     it = start
+    resumed_at(progress, start)
     while it < maxiter:
         q = A(d)
         alpha = delta / float(np.vdot(d, q))

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import InputFileError, save_npz
+from .heartbeat import resumed_at
 from .pcg import PCGResult, load_checkpoint, pack_histories, rhs_fingerprint, unpack_histories
 
 __all__ = ["pcg_batch"]
@@ -118,6 +119,7 @@ def pcg_batch(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
 
     t0 = time.perf_counter() - t_offset
     nbatch = 0
+    resumed_at(progress, int(iters.max()) if len(iters) else 0)
     while True:
         active = np.flatnonzero(~done & (iters < maxiter))
         if active.size == 0:

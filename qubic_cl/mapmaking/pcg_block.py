@@ -41,6 +41,7 @@ import numpy as np
 import scipy.linalg
 
 from ..io import InputFileError, save_npz
+from .heartbeat import resumed_at
 from .pcg import PCGResult, load_checkpoint, pack_histories, rhs_fingerprint, unpack_histories
 
 __all__ = ["pcg_block", "orth"]
@@ -185,6 +186,7 @@ def pcg_block(A_batch, B, M=None, tol: float = 1e-8, maxiter: int = 300,
 
     t0 = time.perf_counter() - t_offset
     nblock = 0
+    resumed_at(progress, it)
     while it < maxiter and P.shape[0] > 0:
         active = np.flatnonzero(~done)
         if active.size == 0:

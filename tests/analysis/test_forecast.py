@@ -296,3 +296,46 @@ def test_sky_reconstruction_stopped_by_maxiter_warns(tmp_path):
     old = sky_record({"niter": np.array(500), "converged": np.array(False)}, path)
     assert old["residual"] is None and sky_warnings(old)[0].endswith("before its tolerance")
     assert sky_warnings(dict(rec, converged=True)) == [] and sky_warnings({}) == []
+
+
+class _Killed(Exception):
+    pass
+
+
+def _kill_at(iteration, logs):
+    """A log that records, and raises _Killed at the PCG heartbeat of ``iteration``."""
+    def log(line):
+        logs.append(line)
+        if f"iteration {iteration} of" in line:
+            raise _Killed(line)
+    return log
+
+
+def test_killed_sky_reconstruction_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    """A forecast killed inside its sky reconstruction leaves the PCG checkpoint; the next
+    run says it resumes, writes the same maps bit for bit as an uninterrupted run
+    (float64), and removes the checkpoint."""
+    import qubic_cl.mapmaking.heartbeat as heartbeat
+    from qubic_cl.analysis.forecast import _sky_reconstruction
+    monkeypatch.setattr(heartbeat, "HEARTBEAT_S", 0.0)
+    cfg = tiny(tmp_path)
+    cfg.mapmaking.checkpoint_every = 3
+    out = tmp_path / "f"
+    out.mkdir()
+    logs = []
+    with pytest.raises(_Killed):
+        _sky_reconstruction(cfg, CASES[1], out, _kill_at(7, logs))
+    ckpt = out / ".pcg_sky_cmb_nrec1.npz"
+    assert ckpt.is_file() and not (out / "sky_cmb_nrec1.npz").exists()
+    logs.clear()
+    sky = _sky_reconstruction(cfg, CASES[1], out, logs.append)
+    assert any("resuming its PCG from .pcg_sky_cmb_nrec1.npz" in x for x in logs)
+    beats = [x for x in logs if "s per iteration" in x]
+    # iterations 1-6 are not redone, and the heartbeat counts the solve's iterations
+    assert "iteration 7 of at most" in beats[0] and "(resumed at 6)" in beats[0]
+    assert not ckpt.exists() and sky["record"]["converged"]
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    ref = _sky_reconstruction(cfg, CASES[1], fresh, lambda *a: None)
+    assert int(sky["niter"]) == int(ref["niter"])
+    np.testing.assert_array_equal(sky["maps"], ref["maps"])

@@ -126,3 +126,30 @@ def test_folder_record_of_an_earlier_version_without_a_key(tmp_path):
     other.noise.fknee = 0.1
     with pytest.raises(ValueError, match=r"another configuration.*noise\.fknee"):
         check_output_folder(other, out)
+
+
+def test_killed_single_realisation_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    """mapmaking.batch = 1: a realisation killed inside its PCG leaves .pcg_<k>.npz; the
+    next run resumes it and writes the file of an uninterrupted run, bit for bit."""
+    import qubic_cl.mapmaking.heartbeat as heartbeat
+    monkeypatch.setattr(heartbeat, "HEARTBEAT_S", 0.0)
+    cfg = tiny()
+    cfg.mapmaking.batch, cfg.mapmaking.mc_tol, cfg.mapmaking.checkpoint_every = 1, 1e-8, 2
+
+    class Killed(Exception):
+        pass
+
+    def kill(line):
+        if "realisation 0, " in line and "iteration 5 of" in line:
+            raise Killed(line)
+
+    with pytest.raises(Killed):
+        run_noise_realizations(cfg, 1, tmp_path / "a", progress=False, log=kill)
+    assert (tmp_path / "a" / ".pcg_0000.npz").is_file()
+    assert not (tmp_path / "a" / "noise_0000.npz").exists()
+    (p,) = run_noise_realizations(cfg, 1, tmp_path / "a", progress=False, log=lambda *a: None)
+    assert not (tmp_path / "a" / ".pcg_0000.npz").exists()
+    (q,) = run_noise_realizations(cfg, 1, tmp_path / "b", progress=False, log=lambda *a: None)
+    a, b = load_realizations([p]), load_realizations([q])
+    assert a["niter"][0] == b["niter"][0] > 5
+    np.testing.assert_array_equal(a["maps"], b["maps"])

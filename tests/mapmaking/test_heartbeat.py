@@ -42,3 +42,29 @@ def test_sink_choice():
         bar = pcg_progress(10, "PCG", progress, beat)
         assert not isinstance(bar, Heartbeat) and bar.disable is (not progress)
         bar.close()
+
+
+def test_resumed_solve_counts_from_the_checkpoint_and_times_this_run():
+    from qubic_cl.mapmaking.heartbeat import resumed_at
+    clock, lines = Clock(), []
+    hb = Heartbeat(lines.append, "PCG x16", total=500, every_s=60, clock=clock)
+    resumed_at(hb, 30)                           # done by an earlier run
+    clock.t += 1000
+    hb.set_postfix(residual="1")                 # no iteration of this run yet
+    assert lines == []
+    for _ in range(3):                           # 25 s per iteration
+        clock.t += 25
+        hb.update(1)
+    hb.set_postfix(residual="2.00e-03")
+    assert lines == ["  PCG x16: iteration 33 of at most 500 (resumed at 30), residual "
+                     "2.00e-03; 358.3 s per iteration, 1075 s so far"]
+    resumed_at(None, 5)                          # no sink: nothing to tell
+
+
+def test_resumed_bar_jumps_to_the_checkpoint(capsys):
+    from qubic_cl.mapmaking.heartbeat import resumed_at
+    bar = pcg_progress(100, "PCG", True)         # a tqdm bar (on stderr)
+    resumed_at(bar, 12)
+    bar.update(1)
+    assert bar.n == 13
+    bar.close()
