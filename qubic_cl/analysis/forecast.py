@@ -169,8 +169,25 @@ def _spectra_patch(cfg, noise, sky) -> np.ndarray:
     return sky["coverage"] > cut
 
 
+def _partial_spectra(path, key, log) -> dict:
+    """{k: (signal, noise) upper-triangle spectra} of the realisations a killed run of
+    :func:`_case_spectra` finished (``path``: its ``.spectra_partial.npz``), or {} when
+    there is none or it belongs to another binning / map list (``key``)."""
+    if not parallel.is_file(path):
+        return {}
+    part = load_npz(path, hint=RECOMPUTE)
+    if str(part.get("key")) != key:
+        return {}
+    done = {int(k): (s, n) for k, s, n in zip(part["k"], part["signal"], part["noise"])}
+    log(f"  spectra: {len(done)} realisations from the interrupted run ({path.name}) reused")
+    return done
+
+
 def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
-    """Signal and noise BB cross-spectra of every realisation (cached per binning)."""
+    """Signal and noise BB cross-spectra of every realisation (cached per binning). The
+    realisations done so far are kept in ``case<N>/.spectra_partial.npz`` after each
+    round (one realisation per rank), so a killed run resumes there; the file is removed
+    once ``spectra.npz`` is written."""
     from tqdm import tqdm
 
     from ..instrument.planck import PLANCK, planck_noise
@@ -194,22 +211,33 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     psky = (_planck_sky(case_config(cfg, case), case, channels, a.planck_beam)
             if channels else None)
     t = time.perf_counter()
-    # Under MPI the ranks share the realisations (k = rank, rank + size, ...); the
-    # workspaces are made first on every rank, the same collective steps on all.
+    # Under MPI the ranks share the realisations, one each per round; the workspaces are
+    # made first on every rank, the same collective steps on all.
     comm = parallel.current()
     cs.prepare()
-    mine = {}
-    for k in tqdm(range(comm.rank, a.nreal, comm.size), desc=f"spectra case {case.number}",
-                  unit="real", disable=not (progress and comm.is_root), leave=False):
-        n = noise["maps"][k].astype(np.float64)
-        s = sky["maps"] + n
-        if channels:
-            pn = np.array([planck_noise(ch, cfg.nside, noise["seed_planck"][k])
-                           for ch in channels])
-            n = np.concatenate([n, pn])
-            s = np.concatenate([s, psky + pn])
-        mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)))
-    done = {k: v for part in comm.allgather(mine) for k, v in part.items()}
+    partial = path.parent / ".spectra_partial.npz"
+    done = _partial_spectra(partial, key, log)
+    todo = [k for k in range(a.nreal) if k not in done]
+    bar = tqdm(total=len(todo), desc=f"spectra case {case.number}", unit="real",
+               disable=not (progress and comm.is_root), leave=False)
+    for i in range(0, len(todo), comm.size):
+        mine = {}
+        for k in todo[i:i + comm.size][comm.rank:comm.rank + 1]:
+            n = noise["maps"][k].astype(np.float64)
+            s = sky["maps"] + n
+            if channels:
+                pn = np.array([planck_noise(ch, cfg.nside, noise["seed_planck"][k])
+                               for ch in channels])
+                n = np.concatenate([n, pn])
+                s = np.concatenate([s, psky + pn])
+            mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)))
+        for part in comm.allgather(mine):
+            done.update(part)
+        ks = sorted(done)
+        save_npz(partial, key=key, k=np.array(ks), signal=np.array([done[k][0] for k in ks]),
+                 noise=np.array([done[k][1] for k in ks]))
+        bar.update(min(comm.size, len(todo) - i))
+    bar.close()
     S = [done[k][0] for k in range(a.nreal)]
     N = [done[k][1] for k in range(a.nreal)]
     nus = np.concatenate([sky["nus"], np.array(channels, float) * 1e9])
@@ -219,6 +247,8 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
                fwhm_deg=np.array(fwhm), labels=np.array(labels), signal=np.array(S),
                noise=np.array(N), fsky=effective_fsky(mask), mask=mask.astype(np.float32))
     save_npz(path, **res)
+    if comm.is_root:
+        partial.unlink(missing_ok=True)
     log(f"  case {case.number}: {len(nus)} maps, {res['signal'].shape[1]} spectra × "
         f"{binning.nbins} bins × {a.nreal} realisations in {time.perf_counter() - t:.0f} s "
         f"(workspaces: {cs.stats.computed} computed, {cs.stats.loaded} loaded)")

@@ -339,3 +339,38 @@ def test_killed_sky_reconstruction_resumes_from_its_checkpoint(tmp_path, monkeyp
     ref = _sky_reconstruction(cfg, CASES[1], fresh, lambda *a: None)
     assert int(sky["niter"]) == int(ref["niter"])
     np.testing.assert_array_equal(sky["maps"], ref["maps"])
+
+
+def test_killed_spectra_resume_from_the_realisations_done(forecast, tmp_path, monkeypatch):
+    """A forecast killed inside a case's spectra keeps the realisations done so far
+    (case<N>/.spectra_partial.npz); the next run computes only the others and gives the
+    spectra of an uninterrupted run (the module's forecast, same configuration)."""
+    from qubic_cl.analysis.spectra import CrossSpectra
+    _, _, ref_out, _ = forecast
+    cfg = tiny(tmp_path)
+    compute, calls = CrossSpectra.compute, []
+
+    def killed_at_5(self, maps):
+        calls.append(1)
+        if len(calls) == 5:                      # realisation 2's noise spectra
+            raise _Killed("spectra")
+        return compute(self, maps)
+
+    monkeypatch.setattr(CrossSpectra, "compute", killed_at_5)
+    with pytest.raises(_Killed):
+        run_forecast(cfg, (1,), progress=False, log=lambda *a: None)
+    out = tmp_path / "run" / "forecast" / "case1"
+    assert (out / ".spectra_partial.npz").is_file() and not (out / "spectra.npz").exists()
+    part = np.load(out / ".spectra_partial.npz")
+    assert list(part["k"]) == [0, 1]
+    calls.clear()
+    monkeypatch.setattr(CrossSpectra, "compute", lambda self, maps: (calls.append(1),
+                                                                     compute(self, maps))[1])
+    logs = []
+    run_forecast(cfg, (1,), progress=False, log=logs.append)
+    assert len(calls) == 2 * (cfg.analysis.nreal - 2)
+    assert any("2 realisations from the interrupted run" in x for x in logs)
+    assert not (out / ".spectra_partial.npz").exists()
+    got, ref = np.load(out / "spectra.npz"), np.load(ref_out / "case1" / "spectra.npz")
+    for name in ("signal", "noise"):
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-10, atol=0)
