@@ -345,12 +345,16 @@ def _spectra(args):
     return 0
 
 
-def _monte_carlo_plan(cfg, nrecs, out) -> int:
+def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
     """``--dry-run`` of the Monte-Carlo commands: for each nrec, the realisations already
-    in ``out`` and those to compute, the batch size, the memory of one realisation and
-    the cost of a PCG iteration at the rates of H and Hᵀ timed now; nothing is written."""
+    in ``out`` and those to compute (and a batch's PCG checkpoint), the batch size, the
+    memory of one realisation and the cost of a PCG iteration at the rates of H and Hᵀ
+    timed now; for the forecast ``cases``, the state of their later stages; nothing is
+    written."""
     import copy
 
+    from .analysis.cases import CASES
+    from .analysis.forecast import checkpoint_iteration, stage_status
     from .config import ConfigError
     from .mapmaking.pipeline import batch_size, estimate_memory
     from .simulation import estimate
@@ -379,6 +383,13 @@ def _monte_carlo_plan(cfg, nrecs, out) -> int:
               f"iteration ≤ {it:.1f} s per realisation (one at a time at the measured rates; "
               f"a batch shares each kernel pass and costs less), to mc_tol {m.mc_tol:g}, at "
               f"most {m.maxiter} iterations")
+        for ckpt in sorted(folder.glob(".pcg_*.npz")) if folder.is_dir() else []:
+            it = checkpoint_iteration(ckpt)
+            print(f"  {ckpt.name}: PCG checkpoint at iteration {'?' if it is None else it}"
+                  " (a run resumes that solve there)")
+    for c in cases:
+        for line in stage_status(cfg, CASES[c], out):
+            print(line)
     print("nothing written (--dry-run)")
     return 0
 
@@ -401,7 +412,7 @@ def _forecast(args):
         from .analysis.forecast import check_covariance
         nrecs = sorted({case_config(cfg, CASES[c]).bands.nrec for c in cases})
         check_covariance(cfg, cases)                 # what the run refuses, refused now
-        return _monte_carlo_plan(cfg, nrecs, out)
+        return _monte_carlo_plan(cfg, nrecs, out, cases)
     results = run_forecast(cfg, cases, out, progress=not args.quiet)
     print("sigma(r):")
     for c, f in results.items():

@@ -175,3 +175,34 @@ def test_monte_carlo_dry_run_plans_and_writes_nothing(tmp_path, capsys):
                  'analysis.covariance="mc"']) == 2
     assert "rank ≤ 15, never positive definite" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
+    """fit --dry-run in a folder left by killed runs: a batch's and the sky
+    reconstruction's PCG checkpoints with their iterations, and the spectra partly done
+    (this binning's key), read from the files; nothing changes in the folder."""
+    import numpy as np
+
+    from qubic_cl.analysis.cases import CASES, small_config
+    from qubic_cl.analysis.forecast import _binning_key
+    f = tmp_path / "mc" / "forecast"
+    (f / "noise_nrec1").mkdir(parents=True)
+    (f / "case1").mkdir()
+    np.savez(f / "noise_nrec1" / ".pcg_batch_0000_0003.npz", iteration=np.array(14))
+    np.savez(f / ".pcg_sky_cmb_nrec1.npz", iteration=np.array(120))
+    key = _binning_key(small_config(), CASES[1], [])
+    np.savez(f / "case1" / ".spectra_partial.npz", key=np.array(key), k=np.arange(5),
+             signal=np.zeros((5, 3, 4)), noise=np.zeros((5, 3, 4)))
+    before = sorted(p.name for p in f.rglob("*"))
+    assert main(["fit", "--small", "--case", "1", "--out", str(tmp_path / "mc"),
+                 "--dry-run", "--set", "mapmaking.batch=4"]) == 0
+    text = capsys.readouterr().out
+    assert ".pcg_batch_0000_0003.npz: PCG checkpoint at iteration 14" in text
+    assert ("case 1: sky reconstruction sky_cmb_nrec1.npz: to finish, PCG checkpoint at "
+            "iteration 120") in text
+    assert "case 1: spectra: 5 of 16 realisations done, 11 to compute" in text
+    assert sorted(p.name for p in f.rglob("*")) == before
+    # another binning: the partial spectra do not count
+    assert main(["fit", "--small", "--case", "1", "--out", str(tmp_path / "mc"),
+                 "--dry-run", "--set", "analysis.nlb=10"]) == 0
+    assert "case 1: spectra of 16 realisations: to compute" in capsys.readouterr().out

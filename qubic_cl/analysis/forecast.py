@@ -67,9 +67,67 @@ from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
 from .montecarlo import check_output_folder, noise_maps
 from .report import write_report
 
-__all__ = ["case_likelihood", "run_forecast", "sky_record", "sky_warnings"]
+__all__ = ["case_likelihood", "checkpoint_iteration", "run_forecast", "sky_record",
+           "sky_warnings", "stage_status"]
 
 RECOMPUTE = "delete it and run the same command again to recompute it"
+
+
+def _sky_path(cfg, case, out) -> Path:
+    """The file of the case's noiseless sky reconstruction (shared by the cases with the
+    same sky and nrec)."""
+    nrec = case_config(cfg, case).bands.nrec
+    return Path(out) / f"sky_{'cmb_dust' if case.dust else 'cmb'}_nrec{nrec}.npz"
+
+
+def checkpoint_iteration(path) -> int | None:
+    """The iteration a PCG checkpoint ``path`` was written at (None: no readable one)."""
+    try:
+        with np.load(path) as f:
+            return int(np.max(f["iteration"]))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def stage_status(cfg, case, out) -> list[str]:
+    """What a forecast run in ``out`` still has to do for ``case`` after its noise
+    Monte-Carlo, read from the files (for ``--dry-run``): the sky reconstruction (done,
+    resumable from a PCG checkpoint, or to do) and the spectra (done for this binning,
+    partly done, or to do)."""
+    sky = _sky_path(cfg, case, out)
+    ckpt = sky.parent / f".pcg_{sky.stem}.npz"
+    if sky.is_file():
+        lines = [f"sky reconstruction {sky.name}: done"]
+    elif ckpt.is_file():
+        it = checkpoint_iteration(ckpt)
+        lines = [f"sky reconstruction {sky.name}: to finish, PCG checkpoint at iteration "
+                 f"{'?' if it is None else it} ({ckpt.name})"]
+    else:
+        lines = [f"sky reconstruction {sky.name}: to do"]
+    channels = list(cfg.analysis.planck_channels) if case.planck else []
+    key = _binning_key(cfg, case, channels)
+    folder = Path(out) / f"case{case.number}"
+    nreal = cfg.analysis.nreal
+
+    def key_of(path):
+        try:
+            with np.load(path) as f:
+                return str(f["key"]), (len(f["k"]) if "k" in f.files else nreal)
+        except (OSError, KeyError, ValueError):
+            return None, 0
+
+    full, _ = key_of(folder / "spectra.npz") if (folder / "spectra.npz").is_file() \
+        else (None, 0)
+    part, ndone = key_of(folder / ".spectra_partial.npz") \
+        if (folder / ".spectra_partial.npz").is_file() else (None, 0)
+    if full == key:
+        lines.append(f"spectra of {nreal} realisations: done")
+    elif part == key:
+        lines.append(f"spectra: {ndone} of {nreal} realisations done, {nreal - ndone} to "
+                     "compute")
+    else:
+        lines.append(f"spectra of {nreal} realisations: to compute")
+    return [f"case {case.number}: {x}" for x in lines]
 
 
 def _sky_reconstruction(cfg, case, out, log) -> dict:
@@ -80,7 +138,7 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
     from ..end_to_end import simulate_and_reconstruct
     from ..io import save_npz
     c = case_config(cfg, case)
-    path = out / f"sky_{'cmb_dust' if case.dust else 'cmb'}_nrec{c.bands.nrec}.npz"
+    path = _sky_path(cfg, case, out)
     if not parallel.is_file(path):
         c.noise.enabled = False
         c.mapmaking.planck_noise = False
