@@ -355,6 +355,7 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
 
     from .analysis.cases import CASES
     from .analysis.forecast import checkpoint_iteration, stage_status
+    from .analysis.montecarlo import interrupted_batch
     from .config import ConfigError
     from .mapmaking.pipeline import batch_size, estimate_memory
     from .simulation import estimate
@@ -372,23 +373,24 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
             raise _UserError(f"nrec = {nrec}: {e}") from None
         est = estimate(c)
         folder = out / f"noise_nrec{nrec}"
-        done = sum((folder / f"noise_{k:04d}.npz").is_file() for k in range(nreal))
-        k = batch_size(c, est["nsamp"])
+        todo = [k for k in range(nreal) if not (folder / f"noise_{k:04d}.npz").is_file()]
+        done = nreal - len(todo)
+        k = batch_size(c, est["nsamp"], resume=interrupted_batch(folder, todo))
         need = est["memory_total"] + sum(estimate_memory(c, est["nsamp"]).values())
         it = _pcg_iteration_seconds(c, est, rate)
-        todo = (f"{nreal - done} to compute, {min(k, nreal - done)} solved together "
+        plan = (f"{nreal - done} to compute, {min(k, nreal - done)} solved together "
                 f"(mapmaking.batch = {m.batch})" if done < nreal else "nothing to compute")
         print(f"nrec {nrec}: {nreal} noise realisations, {done} already in {folder}, "
-              f"{todo}; ~{_fmt_bytes(need)} per realisation; a PCG "
+              f"{plan}; ~{_fmt_bytes(need)} per realisation; a PCG "
               f"iteration ≤ {it:.1f} s per realisation (one at a time at the measured rates; "
               f"a batch shares each kernel pass and costs less), to mc_tol {m.mc_tol:g}, at "
               f"most {m.maxiter} iterations")
         for ckpt in sorted(folder.glob(".pcg_*.npz")) if folder.is_dir() else []:
-            it = checkpoint_iteration(ckpt)
-            print(f"  {ckpt.name}: PCG checkpoint at iteration {'?' if it is None else it}"
+            at = checkpoint_iteration(ckpt)
+            print(f"  {ckpt.name}: PCG checkpoint at iteration {'?' if at is None else at}"
                   " (a run resumes that solve there)")
-    for c in cases:
-        for line in stage_status(cfg, CASES[c], out):
+    for number in cases:
+        for line in stage_status(cfg, CASES[number], out):
             print(line)
     print("nothing written (--dry-run)")
     return 0

@@ -44,7 +44,7 @@ from ..mapmaking.deflation import Recycler
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
            "load_realizations", "noise_maps", "check_output_folder", "pcg_summary",
-           "pcg_text"]
+           "pcg_text", "interrupted_batch"]
 
 
 def realization_seeds(seed: int, k: int) -> tuple:
@@ -105,7 +105,13 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
     todo = comm.bcast([k for k, p in enumerate(paths) if not p.is_file()])
     if len(todo) < nreal:
         log(f"  {nreal - len(todo)} of {nreal} noise realisations already done in {out}")
-    kb = comm.bcast(batch_size(cfg, nsamp_from_config(cfg)) if todo else 1)
+    resume = interrupted_batch(out, todo) if comm.is_root else 0
+    kb = comm.bcast(batch_size(cfg, nsamp_from_config(cfg), resume=resume) if todo else 1)
+    if resume > 1 and kb != resume and comm.is_root:
+        log(f"  note: the PCG checkpoint of the interrupted batch {todo[0]}-"
+            f"{todo[0] + resume - 1} is not used: this run solves {kb} together "
+            f"(mapmaking.batch = {cfg.mapmaking.batch}); --set mapmaking.batch={resume} "
+            "would continue it")
     if todo and ngroups > 1:
         log(f"  {ngroups} groups of {comm.size // ngroups} MPI ranks share the realisations")
     if todo and kb > 1:
@@ -170,6 +176,22 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         dt = time.perf_counter() - t_all
         log(f"  {len(todo)} noise realisations in {dt:.0f} s ({dt / len(todo):.1f} s each)")
     return paths
+
+
+def interrupted_batch(out, todo) -> int:
+    """Size of the batch whose PCG checkpoint ``.pcg_batch_<first>_<last>.npz`` starts at
+    the first realisation to do (the batch a killed run was solving), else 0."""
+    if not todo:
+        return 0
+    first = todo[0]
+    for f in sorted(Path(out).glob(f".pcg_batch_{first:04d}_*.npz")):
+        try:
+            last = int(f.stem.rsplit("_", 1)[1])
+        except ValueError:
+            continue
+        if last > first and all(k in todo for k in range(first, last + 1)):
+            return last - first + 1
+    return 0
 
 
 def _heartbeat(log, chunk):

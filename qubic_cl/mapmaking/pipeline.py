@@ -589,10 +589,14 @@ def estimate_memory(cfg, nsamp: int) -> dict:
 MAX_AUTO_BATCH = 16
 
 
-def batch_size(cfg, nsamp: int, available: int | None = None) -> int:
+def batch_size(cfg, nsamp: int, available: int | None = None, resume: int = 0) -> int:
     """Systems a Monte-Carlo solves together: ``mapmaking.batch``, or with 0 the largest
     k ≤ MAX_AUTO_BATCH whose simulations and reconstructions fit in half the available
-    memory (``available`` [bytes], default the system's)."""
+    memory (``available`` [bytes], default the system's). ``resume``: the size of an
+    interrupted batch whose PCG checkpoint the run could continue; with 0 it is kept,
+    when ≤ MAX_AUTO_BATCH and it fits in 80 % of the available memory, so that a run
+    started while memory was freer neither loses the checkpoint nor regroups the
+    realisations."""
     if cfg.mapmaking.batch:
         return cfg.mapmaking.batch
     from ..preflight import available_memory
@@ -604,6 +608,8 @@ def batch_size(cfg, nsamp: int, available: int | None = None) -> int:
     shared = (mem["preconditioner blocks (host, float64)"]
               + mem["deflation space (host, float64)"])
     per = sum(mem.values()) - shared + estimate(cfg)["memory"]["TOD (host, all bands)"]
+    if 1 < resume <= MAX_AUTO_BATCH and shared + resume * per <= 0.8 * available:
+        return int(resume)
     return int(max(1, min(MAX_AUTO_BATCH, (available // 2 - shared) // max(per, 1))))
 
 

@@ -153,3 +153,27 @@ def test_killed_single_realisation_resumes_from_its_checkpoint(tmp_path, monkeyp
     a, b = load_realizations([p]), load_realizations([q])
     assert a["niter"][0] == b["niter"][0] > 5
     np.testing.assert_array_equal(a["maps"], b["maps"])
+
+
+def test_aninterrupted_batch_keeps_its_size(tmp_path):
+    """With mapmaking.batch = 0 the batch size comes from the memory available now; a
+    batch interrupted by a killed run keeps its size when it fits in the memory, so its
+    PCG checkpoint is continued and the realisations are grouped as before."""
+    from qubic_cl.analysis.montecarlo import interrupted_batch
+    from qubic_cl.mapmaking.pipeline import MAX_AUTO_BATCH, batch_size
+    (tmp_path / ".pcg_batch_0016_0031.npz").write_bytes(b"")
+    (tmp_path / ".pcg_batch_0004_0007.npz").write_bytes(b"")
+    assert interrupted_batch(tmp_path, list(range(16, 200))) == 16
+    assert interrupted_batch(tmp_path, list(range(4, 200))) == 4
+    assert interrupted_batch(tmp_path, list(range(5, 200))) == 0     # no batch from 5
+    assert interrupted_batch(tmp_path, [16, 17, 40]) == 0            # 18-31 are done
+    assert interrupted_batch(tmp_path, []) == 0
+    cfg = tiny()
+    nsamp = cfg.pointing.npointings
+    big = 1 << 40
+    assert batch_size(cfg, nsamp, available=big) == MAX_AUTO_BATCH
+    assert batch_size(cfg, nsamp, available=big, resume=3) == 3
+    assert batch_size(cfg, nsamp, available=1, resume=3) == 1         # does not fit
+    assert batch_size(cfg, nsamp, available=big, resume=MAX_AUTO_BATCH + 1) == MAX_AUTO_BATCH
+    cfg.mapmaking.batch = 5                                           # the user's choice
+    assert batch_size(cfg, nsamp, available=big, resume=3) == 5
