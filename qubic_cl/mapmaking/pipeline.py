@@ -593,7 +593,7 @@ def batch_size(cfg, nsamp: int, available: int | None = None, resume: int = 0) -
     """Systems a Monte-Carlo solves together: ``mapmaking.batch``, or with 0 the largest
     k ≤ MAX_AUTO_BATCH whose simulations and reconstructions fit in half the available
     memory (``available`` [bytes], default the system's). ``resume``: the size of an
-    interrupted batch whose PCG checkpoint the run could continue; with 0 it is kept,
+    interrupted batch whose PCG checkpoint the run could continue; with batch 0 it is kept,
     when ≤ MAX_AUTO_BATCH and it fits in 80 % of the available memory, so that a run
     started while memory was freer neither loses the checkpoint nor regroups the
     realisations."""
