@@ -46,6 +46,7 @@ def write_report(cfg, out) -> Path:
         f"ℓ_eff ≥ {a.lmin}, ℓ < {a.lmax or 2 * cfg.nside}. Likelihood: {a.nreal} noise "
         f"realisations, covariance '{a.covariance}'"
         + (f" (noise part '{a.noise_covariance}')" if a.covariance in ("mc", "paper") else "")
+        + (", C⁻¹ × the Hartlap factor" if a.hartlap else "")
         + f", sample variance {'on' if a.sample_variance else 'off'}; emcee "
         f"{a.nwalkers} walkers × {a.nsteps} steps (discard {a.discard}).", "",
         "| case | sky and data | free | maps | spectra × bins | f_sky | σ(r) MCMC | "

@@ -60,3 +60,14 @@ def test_bounded_cases_from_the_warnings_of_older_fits(tmp_path):
     fits[2]["warnings"] = ["alpha_d: the posterior piles up at its upper prior edge 10 (...)"]
     text = _write(tmp_path, fits)
     assert "Case 2 has a posterior bounded by the prior" in text
+
+
+def test_header_says_when_the_inverse_is_hartlap_scaled(tmp_path):
+    cfg = SimulationConfig()
+    cfg.analysis.covariance, cfg.analysis.hartlap = "mc", True
+    (tmp_path / "case1").mkdir()
+    (tmp_path / "case1" / "fit.json").write_text(json.dumps(_fit(1, 0.03)))
+    text = write_report(cfg, tmp_path).read_text()
+    assert "covariance 'mc' (noise part 'full'), C⁻¹ × the Hartlap factor" in text
+    cfg.analysis.hartlap = False
+    assert "Hartlap" not in write_report(cfg, tmp_path).read_text()
