@@ -354,9 +354,10 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
     import copy
 
     from .analysis.cases import CASES
-    from .analysis.forecast import checkpoint_iteration, stage_status
+    from .analysis.forecast import stage_status
     from .analysis.montecarlo import interrupted_batch
     from .config import ConfigError
+    from .mapmaking.pcg import checkpoint_iteration
     from .mapmaking.pipeline import batch_size, estimate_memory
     from .simulation import estimate
     from .simulation.throughput import measure_rate

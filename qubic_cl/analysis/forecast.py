@@ -63,12 +63,12 @@ import numpy as np
 
 from .. import folders, parallel, provenance
 from ..io import load_npz
+from ..mapmaking.pcg import checkpoint_iteration
 from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
 from .montecarlo import check_output_folder, noise_maps
 from .report import write_report
 
-__all__ = ["case_likelihood", "checkpoint_iteration", "run_forecast", "sky_record",
-           "sky_warnings", "stage_status"]
+__all__ = ["case_likelihood", "run_forecast", "sky_record", "sky_warnings", "stage_status"]
 
 RECOMPUTE = "delete it and run the same command again to recompute it"
 
@@ -78,15 +78,6 @@ def _sky_path(cfg, case, out) -> Path:
     same sky and nrec)."""
     nrec = case_config(cfg, case).bands.nrec
     return Path(out) / f"sky_{'cmb_dust' if case.dust else 'cmb'}_nrec{nrec}.npz"
-
-
-def checkpoint_iteration(path) -> int | None:
-    """The iteration a PCG checkpoint ``path`` was written at (None: no readable one)."""
-    try:
-        with np.load(path) as f:
-            return int(np.max(f["iteration"]))
-    except (OSError, KeyError, ValueError):
-        return None
 
 
 def stage_status(cfg, case, out) -> list[str]:

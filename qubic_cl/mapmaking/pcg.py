@@ -26,8 +26,8 @@ import numpy as np
 from ..io import InputFileError
 from .heartbeat import resumed_at
 
-__all__ = ["pcg", "PCGResult", "load_checkpoint", "rhs_fingerprint", "pack_histories",
-           "unpack_histories"]
+__all__ = ["pcg", "PCGResult", "checkpoint_iteration", "load_checkpoint", "rhs_fingerprint",
+           "pack_histories", "unpack_histories"]
 
 
 @dataclass
@@ -81,6 +81,15 @@ def load_checkpoint(path: Path, keys=_STATE) -> dict:
     # truncated or corrupt: BadZipFile (no central directory, bad CRC), EOFError, ValueError
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputFileError(f"checkpoint: {path} is damaged ({exc}); {_RESTART}") from exc
+
+
+def checkpoint_iteration(path: Path) -> int | None:
+    """The iteration the PCG checkpoint ``path`` was written at (the latest of a batch's
+    systems); None if it is damaged or not a checkpoint."""
+    try:
+        return int(np.max(load_checkpoint(path, ("iteration",))["iteration"]))
+    except (InputFileError, OSError):
+        return None
 
 
 def pack_histories(histories) -> dict:

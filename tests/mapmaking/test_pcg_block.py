@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from qubic_cl.io import InputFileError
+from qubic_cl.mapmaking.pcg import checkpoint_iteration
 from qubic_cl.mapmaking.pcg_batch import pcg_batch
 from qubic_cl.mapmaking.pcg_block import orth, pcg_block
 
@@ -108,6 +109,7 @@ def test_resume_is_bit_identical(tmp_path):
     part = pcg_block(_batched(A), B, M, tol=1e-10, maxiter=7, checkpoint=ckpt,
                      checkpoint_every=2)
     assert all(r.niter == 7 and not r.converged for r in part) and ckpt.is_file()
+    assert checkpoint_iteration(ckpt) == 7        # and written where maxiter stops it
     resumed = pcg_block(_batched(A), B, M, tol=1e-10, maxiter=1000, checkpoint=ckpt,
                         checkpoint_every=3)
     for a, b in zip(full, resumed):
@@ -120,6 +122,10 @@ def test_resume_is_bit_identical(tmp_path):
         pcg_block(_batched(A), B * 2, M, tol=1e-10, checkpoint=ckpt)
     other = tmp_path / "batch.npz"
     pcg_batch(_batched(A), B, M, tol=1e-10, maxiter=3, checkpoint=other)
+    assert checkpoint_iteration(other) == 3
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert checkpoint_iteration(tmp_path / "junk.npz") is None
+    assert checkpoint_iteration(tmp_path / "absent.npz") is None
     with pytest.raises(InputFileError, match="not a PCG checkpoint"):
         pcg_block(_batched(A), B, M, tol=1e-10, checkpoint=other)
 
