@@ -100,20 +100,12 @@ def stage_status(cfg, case, out) -> list[str]:
     folder = Path(out) / f"case{case.number}"
     nreal = cfg.analysis.nreal
 
-    def key_of(path):
-        try:
-            with np.load(path) as f:
-                return str(f["key"]), (len(f["k"]) if "k" in f.files else nreal)
-        except (OSError, KeyError, ValueError):
-            return None, 0
-
-    full, _ = key_of(folder / "spectra.npz") if (folder / "spectra.npz").is_file() \
-        else (None, 0)
-    part, ndone = key_of(folder / ".spectra_partial.npz") \
-        if (folder / ".spectra_partial.npz").is_file() else (None, 0)
-    if full == key:
+    stored = (_stored_realisations(folder / "spectra.npz", key)
+              | _stored_realisations(folder / ".spectra_partial.npz", key))
+    ndone = len([k for k in stored if k < nreal])
+    if ndone == nreal:
         lines.append(f"spectra of {nreal} realisations: done")
-    elif part == key:
+    elif ndone:
         lines.append(f"spectra: {ndone} of {nreal} realisations done, {nreal - ndone} to "
                      "compute")
     else:
@@ -192,13 +184,58 @@ def _planck_sky(cfg, case, channels, beam: bool) -> np.ndarray:
     return maps
 
 
+_NREAL_SLOT = 4                     # where n_real sits in a spectra cache key
+
+
 def _binning_key(cfg, case, channels) -> str:
+    """The cache key of a case's spectra (JSON): the binning, the maps and n_real."""
     a = cfg.analysis
     key = [a.aposize, a.nlb, a.lmin, a.lmax, a.nreal,
            list(channels) if case.planck else [], a.planck_beam]
     if a.mask_cut:                  # appended only when set: earlier caches stay valid
         key.append(a.mask_cut)
+    if case.spectral_imaging and a.nrec_spectral_imaging != 2:      # the same
+        key.append(["nrec", a.nrec_spectral_imaging])
     return json.dumps(key)
+
+
+def same_binning(stored, key) -> bool:
+    """Whether the spectra cache key ``stored`` is ``key`` up to n_real. The spectra of
+    realisation k depend on the binning, the map list and noise map k, not on how many
+    realisations the run had, so such a file's realisations are reused."""
+    try:
+        a, b = json.loads(str(stored)), json.loads(key)
+        del a[_NREAL_SLOT], b[_NREAL_SLOT]
+    except (ValueError, TypeError, IndexError):
+        return False
+    return a == b
+
+
+def _stored_spectra(stored, key) -> dict:
+    """{k: (signal, noise) upper-triangle spectra} of the realisations in ``stored`` (a
+    loaded ``spectra.npz``, rows 0, 1, ..., or ``.spectra_partial.npz``, rows ``k``) if
+    its key is ``key`` up to n_real, else {}."""
+    if stored is None or not same_binning(stored.get("key"), key):
+        return {}
+    ks = stored["k"] if "k" in stored else range(len(stored["noise"]))
+    return {int(k): (s, n) for k, s, n in zip(ks, stored["signal"], stored["noise"])}
+
+
+def _first_realisations(sp: dict, nreal: int, key: str) -> dict:
+    """The spectra ``sp`` of a run with more realisations, cut to the first ``nreal``."""
+    return dict(sp, key=key, signal=sp["signal"][:nreal], noise=sp["noise"][:nreal])
+
+
+def _stored_realisations(path, key) -> set:
+    """The realisations whose spectra the file ``path`` holds for the binning of ``key``
+    (empty: no file, another binning, or unreadable); read for ``--dry-run``."""
+    try:
+        with np.load(path) as f:
+            if not same_binning(f["key"], key):
+                return set()
+            return {int(k) for k in (f["k"] if "k" in f.files else range(len(f["noise"])))}
+    except (OSError, KeyError, ValueError):
+        return set()
 
 
 def _spectra_patch(cfg, noise, sky) -> np.ndarray:
@@ -218,25 +255,14 @@ def _spectra_patch(cfg, noise, sky) -> np.ndarray:
     return sky["coverage"] > cut
 
 
-def _partial_spectra(path, key, log) -> dict:
-    """{k: (signal, noise) upper-triangle spectra} of the realisations a killed run of
-    :func:`_case_spectra` finished (``path``: its ``.spectra_partial.npz``), or {} when
-    there is none or it belongs to another binning / map list (``key``)."""
-    if not parallel.is_file(path):
-        return {}
-    part = load_npz(path, hint=RECOMPUTE)
-    if str(part.get("key")) != key:
-        return {}
-    done = {int(k): (s, n) for k, s, n in zip(part["k"], part["signal"], part["noise"])}
-    log(f"  spectra: {len(done)} realisations from the interrupted run ({path.name}) reused")
-    return done
-
-
 def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     """Signal and noise BB cross-spectra of every realisation (cached per binning). The
     realisations done so far are kept in ``case<N>/.spectra_partial.npz`` after each
     round (one realisation per rank), so a killed run resumes there; the file is removed
-    once ``spectra.npz`` is written."""
+    once ``spectra.npz`` is written (unless it holds realisations beyond n_real). A
+    ``spectra.npz`` of the same binning and more realisations gives its first n_real
+    (and is left as it is); one of fewer gives those it has, and only the others are
+    computed."""
     from tqdm import tqdm
 
     from ..instrument.planck import PLANCK, planck_noise
@@ -246,12 +272,18 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     channels = list(a.planck_channels) if case.planck else []
     key = _binning_key(cfg, case, channels)
     path = out / f"case{case.number}" / "spectra.npz"
-    if parallel.is_file(path):
-        cached = load_npz(path, hint=RECOMPUTE)
+    cached = load_npz(path, hint=RECOMPUTE) if parallel.is_file(path) else None
+    if cached is not None:
         if str(cached.get("key")) == key:
             log(f"  case {case.number}: spectra already computed, reused ({path})")
             return cached
-        log(f"  case {case.number}: binning or map list changed, spectra recomputed")
+        if not same_binning(cached.get("key"), key):
+            log(f"  case {case.number}: binning or map list changed, spectra recomputed")
+            cached = None
+        elif len(cached["noise"]) >= a.nreal:    # kept whole: not rewritten smaller
+            log(f"  case {case.number}: spectra of the first {a.nreal} of the "
+                f"{len(cached['noise'])} realisations in {path} reused")
+            return _first_realisations(cached, a.nreal, key)
     mask = make_mask(_spectra_patch(cfg, noise, sky), aposize_deg=a.aposize)
     binning = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin)
     fwhm = [float(np.degrees(f)) for f in sky["fwhm"]] + \
@@ -264,9 +296,17 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     # made first on every rank, the same collective steps on all.
     comm = parallel.current()
     cs.prepare()
+    # Every realisation's spectra stored with this binning are reused, whatever n_real
+    # their run had: those of a smaller finished run (spectra.npz) and of a killed run
+    # (.spectra_partial.npz, kept whole: it may hold realisations beyond this n_real).
     partial = path.parent / ".spectra_partial.npz"
-    done = _partial_spectra(partial, key, log)
+    done = _stored_spectra(cached, key)
+    if parallel.is_file(partial):
+        done.update(_stored_spectra(load_npz(partial, hint=RECOMPUTE), key))
     todo = [k for k in range(a.nreal) if k not in done]
+    if len(todo) < a.nreal:
+        log(f"  case {case.number}: spectra of {a.nreal - len(todo)} of {a.nreal} "
+            f"realisations reused from an earlier run ({path.name}, {partial.name})")
     bar = tqdm(total=len(todo), desc=f"spectra case {case.number}", unit="real",
                disable=not (progress and comm.is_root), leave=False)
     for i in range(0, len(todo), comm.size):
@@ -296,7 +336,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
                fwhm_deg=np.array(fwhm), labels=np.array(labels), signal=np.array(S),
                noise=np.array(N), fsky=effective_fsky(mask), mask=mask.astype(np.float32))
     save_npz(path, **res)
-    if comm.is_root:
+    if comm.is_root and max(done) < a.nreal:
         partial.unlink(missing_ok=True)
     log(f"  case {case.number}: {len(nus)} maps, {res['signal'].shape[1]} spectra × "
         f"{binning.nbins} bins × {a.nreal} realisations in {time.perf_counter() - t:.0f} s "

@@ -174,10 +174,10 @@ def noise_bb_spectra(cfg, realisations, cache_dir=None) -> dict:
 def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int) -> dict | None:
     """The noise BB auto-spectra of the first ``nmaps`` (QUBIC) maps from a forecast
     case of ``nrec`` maps per band already in ``out`` (``case<N>/spectra.npz`` with the
-    current binning and ``nreal`` realisations), or None."""
+    current binning and at least ``nreal`` realisations: the first ``nreal``), or None."""
     from ..io import load_npz
     from .cases import CASES, case_config
-    from .forecast import _binning_key
+    from .forecast import _binning_key, same_binning
     from .spectra import spectrum_pairs
     for number, case in CASES.items():
         if case_config(cfg, case).bands.nrec != nrec:
@@ -190,9 +190,9 @@ def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int) -> dict 
             sp = load_npz(path)
         except ValueError:
             continue
-        if str(sp.get("key")) != _binning_key(cfg, case, channels):
+        if not same_binning(sp.get("key"), _binning_key(cfg, case, channels)):
             continue
-        noise = np.asarray(sp["noise"])
+        noise = np.asarray(sp["noise"])[:nreal]
         ntot = len(sp["labels"])
         if noise.shape[0] != nreal or ntot < nmaps:
             continue

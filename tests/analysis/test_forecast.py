@@ -369,8 +369,71 @@ def test_killed_spectra_resume_from_the_realisations_done(forecast, tmp_path, mo
     logs = []
     run_forecast(cfg, (1,), progress=False, log=logs.append)
     assert len(calls) == 2 * (cfg.analysis.nreal - 2)
-    assert any("2 realisations from the interrupted run" in x for x in logs)
+    assert any("spectra of 2 of 4 realisations reused from an earlier run" in x for x in logs)
     assert not (out / ".spectra_partial.npz").exists()
     got, ref = np.load(out / "spectra.npz"), np.load(ref_out / "case1" / "spectra.npz")
     for name in ("signal", "noise"):
         np.testing.assert_allclose(got[name], ref[name], rtol=1e-10, atol=0)
+
+
+def test_spectra_reused_when_nreal_changes(forecast, tmp_path, monkeypatch):
+    """Each realisation's spectra depend on the binning and its noise map, not on n_real:
+    a forecast on more realisations than an earlier one computes only the new ones and
+    gives the spectra of a run made at once; one on fewer takes the first n_real and
+    leaves the larger file as it is."""
+    import copy
+    import shutil
+
+    from qubic_cl.analysis.forecast import stage_status
+    from qubic_cl.analysis.spectra import CrossSpectra
+    cfg, _, ref_out, _ = forecast
+    dst = tmp_path / "forecast"
+    shutil.copytree(ref_out, dst)
+    spectra = dst / "case1" / "spectra.npz"
+    spectra.unlink()
+    compute, calls = CrossSpectra.compute, []
+    monkeypatch.setattr(CrossSpectra, "compute", lambda self, maps: (calls.append(1),
+                                                                     compute(self, maps))[1])
+    two = copy.deepcopy(cfg)
+    two.analysis.nreal = 2
+    run_forecast(two.validate(), (1,), out=dst, progress=False, log=lambda *a: None)
+    assert len(calls) == 2 * 2 and len(np.load(spectra)["noise"]) == 2
+    assert stage_status(cfg, CASES[1], dst)[-1] == \
+        "case 1: spectra: 2 of 4 realisations done, 2 to compute"
+    calls.clear()
+    logs = []
+    run_forecast(cfg, (1,), out=dst, progress=False, log=logs.append)
+    assert len(calls) == 2 * (4 - 2)
+    assert any("spectra of 2 of 4 realisations reused" in x for x in logs)
+    got, ref = np.load(spectra), np.load(ref_out / "case1" / "spectra.npz")
+    assert str(got["key"]) == str(ref["key"])
+    for name in ("signal", "noise"):
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-10, atol=0)
+    calls.clear()
+    mtime = spectra.stat().st_mtime_ns
+    fit = run_forecast(two.validate(), (1,), out=dst, progress=False,
+                       log=logs.append)[1]
+    assert calls == [] and spectra.stat().st_mtime_ns == mtime
+    assert any("first 2 of the 4 realisations" in x for x in logs)
+    assert stage_status(two, CASES[1], dst)[-1] == "case 1: spectra of 2 realisations: done"
+    assert fit["nreal"] == 2
+    other = copy.deepcopy(cfg)
+    other.analysis.nlb = 12                         # another binning: nothing reused
+    assert stage_status(other.validate(), CASES[1], dst)[-1] == \
+        "case 1: spectra of 4 realisations: to compute"
+
+
+def test_spectra_key_holds_the_spectral_imaging_nrec():
+    """Case 4's spectra of nrec 3 maps per band are not those of nrec 2 (earlier versions
+    reused them); the nrec-2 key is the one earlier versions wrote (7 entries), and the
+    other cases' keys do not depend on it."""
+    import copy
+
+    from qubic_cl.analysis.forecast import _binning_key, same_binning
+    two = small_config()
+    three = copy.deepcopy(two)
+    three.analysis.nrec_spectral_imaging = 3
+    ch = list(two.analysis.planck_channels)
+    k2, k3 = _binning_key(two, CASES[4], ch), _binning_key(three, CASES[4], ch)
+    assert len(json.loads(k2)) == 7 and not same_binning(k3, k2)
+    assert _binning_key(two, CASES[3], ch) == _binning_key(three, CASES[3], ch)

@@ -261,6 +261,10 @@ def test_forecast_spectra_are_reused(tmp_path):
     assert got is not None and "case 3" in got["source"]
     np.testing.assert_array_equal(got["bb"], noise[:, :1])
     assert forecast_noise_spectra(cfg, tmp_path, 2, 2, 2) is None     # no nrec-2 case
+    # a run on fewer realisations takes the first ones; one on more finds none
+    np.testing.assert_array_equal(forecast_noise_spectra(cfg, tmp_path, 1, 1, 1)["bb"],
+                                  noise[:1, :1])
+    assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 3) is None
     _write_budget(cfg, 1, rel, 3, sp, tmp_path, log=lambda *a: None)
     B = json.loads((tmp_path / "noise_nrec1" / BUDGET_JSON).read_text())
     np.testing.assert_allclose(B["maps"][0]["nl_bb"], noise[:, 0].mean(axis=0))
