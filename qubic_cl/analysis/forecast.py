@@ -230,11 +230,8 @@ def _stored_realisations(path, key) -> set:
     """The realisations whose spectra the file ``path`` holds for the binning of ``key``
     (empty: no file, another binning, or unreadable); read for ``--dry-run``."""
     try:
-        with np.load(path) as f:
-            if not same_binning(f["key"], key):
-                return set()
-            return {int(k) for k in (f["k"] if "k" in f.files else range(len(f["noise"])))}
-    except (OSError, KeyError, ValueError):
+        return set(_stored_spectra(load_npz(path), key))
+    except (OSError, ValueError):          # absent, or damaged (InputFileError)
         return set()
 
 

@@ -155,7 +155,7 @@ def test_killed_single_realisation_resumes_from_its_checkpoint(tmp_path, monkeyp
     np.testing.assert_array_equal(a["maps"], b["maps"])
 
 
-def test_aninterrupted_batch_keeps_its_size(tmp_path):
+def test_an_interrupted_batch_keeps_its_size(tmp_path):
     """With mapmaking.batch = 0 the batch size comes from the memory available now; a
     batch interrupted by a killed run keeps its size when it fits in the memory, so its
     PCG checkpoint is continued and the realisations are grouped as before."""
