@@ -14,7 +14,8 @@ already there (a killed run resumes; nothing finished is recomputed):
 * ``case<N>/spectra.npz``: NaMaster BB cross-spectra (spec 8.1–8.2) of the signal maps
   (sky + noise k) and of the noise maps, for every realisation k, with the C1-apodised
   patch mask and the beam equalisation of ``spectra.CrossSpectra``; workspaces cached in
-  ``workspaces/``.
+  ``workspaces/``. Each realisation's row carries the fingerprint of its maps, and rows
+  whose maps changed since are recomputed.
 * ``case<N>/fit.json``, ``chain.npz``, ``triangle.png``, ``spectra.png``: the likelihood
   (spec 8.4): data = mean signal spectra − mean noise spectra, covariance, emcee
   posterior and Fisher σ from the same covariance; ``fit.json`` ``"warnings"``: the
@@ -55,6 +56,7 @@ paper).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -84,7 +86,8 @@ def stage_status(cfg, case, out) -> list[str]:
     """What a forecast run in ``out`` still has to do for ``case`` after its noise
     Monte-Carlo, read from the files (for ``--dry-run``): the sky reconstruction (done,
     resumable from a PCG checkpoint, or to do) and the spectra (done for this binning,
-    partly done, or to do)."""
+    partly done, or to do; the noise maps are not read, so spectra whose maps changed
+    since, which the run recomputes, count as done)."""
     sky = _sky_path(cfg, case, out)
     ckpt = sky.parent / f".pcg_{sky.stem}.npz"
     if sky.is_file():
@@ -212,18 +215,46 @@ def same_binning(stored, key) -> bool:
 
 
 def _stored_spectra(stored, key) -> dict:
-    """{k: (signal, noise) upper-triangle spectra} of the realisations in ``stored`` (a
-    loaded ``spectra.npz``, rows 0, 1, ..., or ``.spectra_partial.npz``, rows ``k``) if
-    its key is ``key`` up to n_real, else {}."""
+    """{k: (signal, noise, fingerprint)} of the realisations in ``stored`` (a loaded
+    ``spectra.npz``, rows 0, 1, ..., or ``.spectra_partial.npz``, rows ``k``) if its key
+    is ``key`` up to n_real, else {}: upper-triangle spectra and the fingerprint of the
+    maps they were computed from (``_map_fingerprints``; 0 in files of earlier versions,
+    which did not store it)."""
     if stored is None or not same_binning(stored.get("key"), key):
         return {}
     ks = stored["k"] if "k" in stored else range(len(stored["noise"]))
-    return {int(k): (s, n) for k, s, n in zip(ks, stored["signal"], stored["noise"])}
+    fps = stored["fingerprint"] if "fingerprint" in stored else np.zeros(len(ks), np.uint64)
+    return {int(k): (s, n, np.uint64(f))
+            for k, s, n, f in zip(ks, stored["signal"], stored["noise"], fps)}
+
+
+def _map_fingerprints(noise, sky, nreal: int) -> np.ndarray:
+    """(nreal,) uint64: for realisation k, the first 8 bytes of the SHA-1 of what its
+    spectra are computed from: the sky maps, noise map k and the seed of its Planck
+    noise. Noise maps recomputed differently (another batching: differences at
+    ``mc_tol``) or another sky reconstruction change it, and the stored spectra of those
+    realisations are then recomputed, not reused."""
+    base = hashlib.sha1(np.ascontiguousarray(sky["maps"]))
+    out = np.empty(nreal, np.uint64)
+    for k in range(nreal):
+        h = base.copy()
+        h.update(np.ascontiguousarray(noise["maps"][k]))
+        h.update(np.int64(noise["seed_planck"][k]).tobytes())
+        out[k] = np.frombuffer(h.digest()[:8], np.uint64)[0]
+    return out
+
+
+def _stale(rows: dict, fingerprints) -> set:
+    """The realisations k < n_real of ``rows`` (``_stored_spectra``) whose stored
+    fingerprint is not that of this run's maps (0, not stored, counts as the same)."""
+    return {k for k, (_, _, f) in rows.items()
+            if k < len(fingerprints) and f and f != fingerprints[k]}
 
 
 def _first_realisations(sp: dict, nreal: int, key: str) -> dict:
     """The spectra ``sp`` of a run with more realisations, cut to the first ``nreal``."""
-    return dict(sp, key=key, signal=sp["signal"][:nreal], noise=sp["noise"][:nreal])
+    cut = {n: sp[n][:nreal] for n in ("signal", "noise", "fingerprint") if n in sp}
+    return dict(sp, key=key, **cut)
 
 
 def _stored_realisations(path, key) -> set:
@@ -270,17 +301,19 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     key = _binning_key(cfg, case, channels)
     path = out / f"case{case.number}" / "spectra.npz"
     cached = load_npz(path, hint=RECOMPUTE) if parallel.is_file(path) else None
-    if cached is not None:
+    if cached is not None and not same_binning(cached.get("key"), key):
+        log(f"  case {case.number}: binning or map list changed, spectra recomputed")
+        cached = None
+    fingerprints = _map_fingerprints(noise, sky, a.nreal)
+    stored = _stored_spectra(cached, key)
+    stale = _stale(stored, fingerprints)
+    if cached is not None and not stale and len(stored) >= a.nreal:
         if str(cached.get("key")) == key:
             log(f"  case {case.number}: spectra already computed, reused ({path})")
             return cached
-        if not same_binning(cached.get("key"), key):
-            log(f"  case {case.number}: binning or map list changed, spectra recomputed")
-            cached = None
-        elif len(cached["noise"]) >= a.nreal:    # kept whole: not rewritten smaller
-            log(f"  case {case.number}: spectra of the first {a.nreal} of the "
-                f"{len(cached['noise'])} realisations in {path} reused")
-            return _first_realisations(cached, a.nreal, key)
+        log(f"  case {case.number}: spectra of the first {a.nreal} of the "    # kept whole
+            f"{len(stored)} realisations in {path} reused")
+        return _first_realisations(cached, a.nreal, key)
     mask = make_mask(_spectra_patch(cfg, noise, sky), aposize_deg=a.aposize)
     binning = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin)
     fwhm = [float(np.degrees(f)) for f in sky["fwhm"]] + \
@@ -296,11 +329,18 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     # Every realisation's spectra stored with this binning are reused, whatever n_real
     # their run had: those of a smaller finished run (spectra.npz) and of a killed run
     # (.spectra_partial.npz, kept whole: it may hold realisations beyond this n_real).
+    # Rows whose maps have changed since (``_map_fingerprints``) are dropped.
     partial = path.parent / ".spectra_partial.npz"
-    done = _stored_spectra(cached, key)
+    done = {k: v for k, v in stored.items() if k not in stale}
     if parallel.is_file(partial):
-        done.update(_stored_spectra(load_npz(partial, hint=RECOMPUTE), key))
+        rows = _stored_spectra(load_npz(partial, hint=RECOMPUTE), key)
+        changed = _stale(rows, fingerprints)
+        stale |= changed
+        done.update({k: v for k, v in rows.items() if k not in changed})
     todo = [k for k in range(a.nreal) if k not in done]
+    if stale - set(done):
+        log(f"  case {case.number}: the maps of {len(stale - set(done))} realisation(s) "
+            "changed since their spectra were computed; those are recomputed")
     if len(todo) < a.nreal:
         log(f"  case {case.number}: spectra of {a.nreal - len(todo)} of {a.nreal} "
             f"realisations reused from an earlier run ({path.name}, {partial.name})")
@@ -316,12 +356,14 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
                                for ch in channels])
                 n = np.concatenate([n, pn])
                 s = np.concatenate([s, psky + pn])
-            mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)))
+            mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)),
+                       fingerprints[k])
         for part in comm.allgather(mine):
             done.update(part)
         ks = sorted(done)
         save_npz(partial, key=key, k=np.array(ks), signal=np.array([done[k][0] for k in ks]),
-                 noise=np.array([done[k][1] for k in ks]))
+                 noise=np.array([done[k][1] for k in ks]),
+                 fingerprint=np.array([done[k][2] for k in ks], np.uint64))
         bar.update(min(comm.size, len(todo) - i))
     bar.close()
     S = [done[k][0] for k in range(a.nreal)]
@@ -331,7 +373,8 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
              [f"Planck {c} GHz" for c in channels]
     res = dict(key=key, ell_eff=binning.ell_eff, delta_ell=float(a.nlb), nus=nus,
                fwhm_deg=np.array(fwhm), labels=np.array(labels), signal=np.array(S),
-               noise=np.array(N), fsky=effective_fsky(mask), mask=mask.astype(np.float32))
+               noise=np.array(N), fingerprint=fingerprints, fsky=effective_fsky(mask),
+               mask=mask.astype(np.float32))
     save_npz(path, **res)
     if comm.is_root and max(done) < a.nreal:
         partial.unlink(missing_ok=True)

@@ -423,6 +423,55 @@ def test_spectra_reused_when_nreal_changes(forecast, tmp_path, monkeypatch):
         "case 1: spectra of 4 realisations: to compute"
 
 
+def test_spectra_recomputed_for_noise_maps_that_changed(forecast, tmp_path, monkeypatch):
+    """The spectra of a realisation whose noise map is not the one they were computed
+    from (a file recomputed with another batching, here scaled by 1 + 1e-6) are
+    recomputed, and only those; a ``spectra.npz`` of an earlier version (no fingerprint)
+    is trusted as before."""
+    import shutil
+
+    from qubic_cl.analysis.forecast import _map_fingerprints
+    from qubic_cl.analysis.montecarlo import load_realizations
+    from qubic_cl.analysis.spectra import CrossSpectra
+    from qubic_cl.io import load_npz, save_npz
+    cfg, _, ref_out, _ = forecast
+    dst = tmp_path / "forecast"
+    shutil.copytree(ref_out, dst)
+    spectra = dst / "case1" / "spectra.npz"
+    ref = load_npz(spectra)
+    noise_files = sorted((dst / "noise_nrec1").glob("noise_*.npz"))
+    fp = _map_fingerprints(load_realizations(noise_files),
+                           load_npz(dst / "sky_cmb_nrec1.npz"), cfg.analysis.nreal)
+    np.testing.assert_array_equal(ref["fingerprint"], fp)
+    assert len(set(fp)) == len(fp)
+    f, scale = load_npz(noise_files[1]), np.float32(1 + 1e-6)
+    save_npz(noise_files[1], **dict(f, maps=f["maps"] * scale))
+    compute, calls = CrossSpectra.compute, []
+    monkeypatch.setattr(CrossSpectra, "compute", lambda self, maps: (calls.append(1),
+                                                                     compute(self, maps))[1])
+    logs = []
+    run_forecast(cfg, (1,), out=dst, progress=False, log=logs.append)
+    assert len(calls) == 2                         # realisation 1: signal and noise
+    assert any("the maps of 1 realisation(s) changed" in x for x in logs)
+    got = load_npz(spectra)
+    keep = [0, 2, 3]
+    for name in ("signal", "noise"):
+        np.testing.assert_array_equal(got[name][keep], ref[name][keep])
+        assert not np.array_equal(got[name][1], ref[name][1])
+    # the noise spectra are quadratic in the maps (to the float32 rounding of the maps)
+    want = ref["noise"][1] * float(scale) ** 2
+    np.testing.assert_allclose(got["noise"][1], want, rtol=0, atol=1e-7 * abs(want).max())
+    assert got["fingerprint"][1] != ref["fingerprint"][1]
+    np.testing.assert_array_equal(got["fingerprint"][keep], ref["fingerprint"][keep])
+    calls.clear()
+    old = {k: v for k, v in got.items() if k != "fingerprint"}
+    old["noise"] = old["noise"] * 2             # any change shows they are read, not redone
+    save_npz(spectra, **old)
+    fit = run_forecast(cfg, (1,), out=dst, progress=False, log=lambda *a: None)[1]
+    assert calls == [] and "fingerprint" not in load_npz(spectra)
+    assert fit["nreal"] == cfg.analysis.nreal
+
+
 def test_spectra_key_holds_the_spectral_imaging_nrec():
     """Case 4's spectra of nrec 3 maps per band are not those of nrec 2 (earlier versions
     reused them); the nrec-2 key is the one earlier versions wrote (7 entries), and the
