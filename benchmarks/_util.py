@@ -12,6 +12,22 @@ def peak_rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
+def machine() -> str:
+    """The CPU model and the number of CPUs this process may use, e.g. "Intel(R) Xeon(R)
+    Processor @ 2.00GHz, 2 CPUs": recorded with benchmark rows, whose timings are
+    comparable only on the same machine kind (and with agreeing ``machine_probe``)."""
+    import os
+    import platform
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f
+                          if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{model}, {len(os.sched_getaffinity(0))} CPUs"
+
+
 def machine_probe(seconds: float = 2.0) -> float:
     """Speed of this machine now, in M nonzeros/s of one fixed float32 scipy CSR
     matrix-vector product (200 000 × 200 000, 2e6 random nonzeros, one thread).

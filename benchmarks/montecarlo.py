@@ -16,8 +16,10 @@ every tolerance and k, and for k > 1 each ``mapmaking.batch_solver`` of ``--solv
 simulation + set-up + PCG, divided by k), the split sim / setup / pcg per realisation,
 iterations (largest of the batch),
 speed-up over the baseline row, peak RSS of the row's process, and the machine's speed
-when the row ran (``_util.machine_probe``: rows whose probes differ by more than 25 % are
-flagged, since they were measured on machines of different speed). ``--json FILE`` keeps
+when the row ran (``_util.machine_probe``, and the rate of H measured by
+``qubic_cl.simulation.throughput.measure_rate``, recorded with the CPU model: rows whose
+probes differ by more than 25 % are flagged, since they were measured on machines of
+different speed). ``--json FILE`` keeps
 the rows measured so far: a killed benchmark resumes where it stopped, in another session
 too when the file is kept (``validation/results/montecarlo_full.json`` holds the
 full-scale rows).
@@ -32,7 +34,7 @@ import sys
 import time
 from pathlib import Path
 
-from _util import machine_probe
+from _util import machine, machine_probe
 
 
 def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="coupled",
@@ -47,7 +49,8 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
     cfg.mapmaking.mc_tol, cfg.mapmaking.maxiter = tol, 2000
     cfg.mapmaking.preconditioner, cfg.mapmaking.batch_solver = preconditioner, solver
     cfgs = [noise_config(cfg.validate(), i) for i in range(k)]
-    probe = machine_probe()
+    from qubic_cl.simulation.throughput import measure_rate
+    probe, h_probe = machine_probe(), measure_rate(cfg)["H"] / 1e6
     t = time.perf_counter()
     sims = [run_simulation(c, progress=False, log=lambda *a: None) for c in cfgs]
     t_sim = time.perf_counter() - t
@@ -68,7 +71,7 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
             "iterations": max(r.niter for r in recs),
             "converged": all(r.converged for r in recs),
             "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-            "probe_mps": probe}
+            "probe_mps": probe, "h_probe_mps": h_probe, "machine": machine()}
 
 
 def _run_row(args, nrec, k, tol, preconditioner, solver):
@@ -109,7 +112,7 @@ def main():
     head = (f"{'nrec':>4} {'precond':>8} {'solver':>11} {'tol':>7} {'k':>3} {'s/real':>8} "
             f"{'sim':>6} "
             f"{'setup':>6} {'pcg':>7} {'iters':>5} {'speed-up':>8} {'RSS GiB':>8} "
-            f"{'probe':>6}")
+            f"{'probe':>6} {'H M/s':>6}")
     print(head + "\n" + "-" * len(head), flush=True)
     done = {}
     if args.json and Path(args.json).is_file():
@@ -137,11 +140,11 @@ def main():
             print(f"{nrec:>4} {precond:>8} {solver:>11} {tol:>7.0e} {k:>3} {r['total']:>8.2f} "
                   f"{r['sim']:>6.2f} {r['setup']:>6.2f} {r['pcg']:>7.2f} "
                   f"{r['iterations']:>5} {base / r['total']:>8.2f} {r['rss_gib']:>8.2f} "
-                  f"{_probe(r):>6}", flush=True)
+                  f"{_probe(r):>6} {_probe(r, 'h_probe_mps'):>6}", flush=True)
     print(f"\n(speed-up: s/real of the first row of the same nrec, today's single solve, "
           f"over this row's; probe: M/s of a fixed scipy CSR product when the row was "
-          f"measured, '-' in rows of earlier versions; {time.perf_counter() - t0:.0f} s in "
-          f"all)")
+          f"measured, H M/s: peak evaluations/s of H then, '-' in rows of earlier "
+          f"versions; {time.perf_counter() - t0:.0f} s in all)")
     odd = _mismatched_probes(list(done.values()))
     if odd:
         print(f"WARNING: {len(odd)} row(s) measured on a machine more than 25 % slower or "
@@ -150,20 +153,25 @@ def main():
               + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in odd) + ")")
 
 
-def _probe(r) -> str:
-    return "-" if r.get("probe_mps") is None else f"{r['probe_mps']:.0f}"
+def _probe(r, name="probe_mps") -> str:
+    return "-" if r.get(name) is None else f"{r[name]:.0f}"
 
 
-def _mismatched_probes(rows, tolerance: float = 0.25) -> list:
-    """The rows whose machine probe is off the median probe by more than ``tolerance``
-    (relative); rows without a probe are not judged."""
+def _mismatched_probes(rows, tolerance: float = 0.25,
+                       probes=("probe_mps", "h_probe_mps")) -> list:
+    """The rows whose machine probe (the scipy CSR product, or H itself: the two need not
+    agree, on one machine CSR ran at 0.6× and H at 0.2× of another's) is off the median
+    of that probe by more than ``tolerance`` (relative); rows without it are not judged."""
     import statistics
-    probes = [r["probe_mps"] for r in rows if r.get("probe_mps")]
-    if len(probes) < 2:
-        return []
-    med = statistics.median(probes)
-    return [r for r in rows if r.get("probe_mps") and
-            abs(r["probe_mps"] / med - 1) > tolerance]
+    odd = []
+    for name in probes:
+        vals = [r[name] for r in rows if r.get(name)]
+        if len(vals) < 2:
+            continue
+        med = statistics.median(vals)
+        odd += [r for r in rows if r.get(name) and abs(r[name] / med - 1) > tolerance
+                and r not in odd]
+    return odd
 
 
 if __name__ == "__main__":
