@@ -244,11 +244,13 @@ def _map_fingerprints(noise, sky, nreal: int) -> np.ndarray:
     return out
 
 
-def _stale(rows: dict, fingerprints) -> set:
-    """The realisations k < n_real of ``rows`` (``_stored_spectra``) whose stored
-    fingerprint is not that of this run's maps (0, not stored, counts as the same)."""
-    return {k for k, (_, _, f) in rows.items()
-            if k < len(fingerprints) and f and f != fingerprints[k]}
+def _current(rows: dict, fingerprints) -> tuple[dict, set]:
+    """``rows`` (``_stored_spectra``) split into those still valid for this run's maps
+    and the set of realisations k < n_real whose stored fingerprint is not that of
+    their map now (0, not stored, counts as the same)."""
+    stale = {k for k, (_, _, f) in rows.items()
+             if k < len(fingerprints) and f and f != fingerprints[k]}
+    return {k: v for k, v in rows.items() if k not in stale}, stale
 
 
 def _first_realisations(sp: dict, nreal: int, key: str) -> dict:
@@ -305,14 +307,13 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
         log(f"  case {case.number}: binning or map list changed, spectra recomputed")
         cached = None
     fingerprints = _map_fingerprints(noise, sky, a.nreal)
-    stored = _stored_spectra(cached, key)
-    stale = _stale(stored, fingerprints)
-    if cached is not None and not stale and len(stored) >= a.nreal:
+    done, stale = _current(_stored_spectra(cached, key), fingerprints)
+    if cached is not None and not stale and len(done) >= a.nreal:
         if str(cached.get("key")) == key:
             log(f"  case {case.number}: spectra already computed, reused ({path})")
             return cached
         log(f"  case {case.number}: spectra of the first {a.nreal} of the "    # kept whole
-            f"{len(stored)} realisations in {path} reused")
+            f"{len(done)} realisations in {path} reused")
         return _first_realisations(cached, a.nreal, key)
     mask = make_mask(_spectra_patch(cfg, noise, sky), aposize_deg=a.aposize)
     binning = Binning(cfg.nside, nlb=a.nlb, lmax=a.lmax or None, lmin=a.lmin)
@@ -331,12 +332,11 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     # (.spectra_partial.npz, kept whole: it may hold realisations beyond this n_real).
     # Rows whose maps have changed since (``_map_fingerprints``) are dropped.
     partial = path.parent / ".spectra_partial.npz"
-    done = {k: v for k, v in stored.items() if k not in stale}
     if parallel.is_file(partial):
-        rows = _stored_spectra(load_npz(partial, hint=RECOMPUTE), key)
-        changed = _stale(rows, fingerprints)
+        rows, changed = _current(_stored_spectra(load_npz(partial, hint=RECOMPUTE), key),
+                                 fingerprints)
+        done.update(rows)
         stale |= changed
-        done.update({k: v for k, v in rows.items() if k not in changed})
     todo = [k for k in range(a.nreal) if k not in done]
     if stale - set(done):
         log(f"  case {case.number}: the maps of {len(stale - set(done))} realisation(s) "
