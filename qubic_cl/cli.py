@@ -85,6 +85,13 @@ def _fmt_bytes(n):
     return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
+def _fmt_duration(seconds: float) -> str:
+    """'42 s', '25 min' or '3.6 h'."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
+
+
 def _print_written(paths, sizes: bool = False):
     print("wrote:")
     for p in paths:
@@ -355,9 +362,9 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
 
     from .analysis.cases import CASES
     from .analysis.forecast import stage_status
-    from .analysis.montecarlo import interrupted_batch
+    from .analysis.montecarlo import interrupted_batch, recorded_cost
     from .config import ConfigError
-    from .mapmaking.pcg import checkpoint_iteration
+    from .mapmaking.pcg import checkpoint_iteration, checkpoint_seconds
     from .mapmaking.pipeline import batch_size, estimate_memory
     from .simulation import estimate
     from .simulation.throughput import measure_rate
@@ -386,10 +393,17 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
               f"iteration ≤ {it:.1f} s per realisation (one at a time at the measured rates; "
               f"a batch shares each kernel pass and costs less), to mc_tol {m.mc_tol:g}, at "
               f"most {m.maxiter} iterations")
+        cost = recorded_cost(folder) if todo else None
+        if cost is not None:
+            print(f"  {cost['file']}, the newest here, records {cost['seconds']:.1f} s per "
+                  f"realisation (a batch of {cost['batch']}): about "
+                  f"{_fmt_duration(cost['seconds'] * len(todo))} for the {len(todo)} to "
+                  "compute at that rate, on the machine and batching it ran with")
         for ckpt in sorted(folder.glob(".pcg_*.npz")) if folder.is_dir() else []:
-            at = checkpoint_iteration(ckpt)
+            at, sec = checkpoint_iteration(ckpt), checkpoint_seconds(ckpt)
             print(f"  {ckpt.name}: PCG checkpoint at iteration {'?' if at is None else at}"
-                  " (a run resumes that solve there)")
+                  + (f" after {_fmt_duration(sec)} of PCG" if sec is not None else "")
+                  + " (a run resumes that solve there)")
     for number in cases:
         for line in stage_status(cfg, CASES[number], out):
             print(line)

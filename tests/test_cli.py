@@ -188,7 +188,11 @@ def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     f = tmp_path / "mc" / "forecast"
     (f / "noise_nrec1").mkdir(parents=True)
     (f / "case1").mkdir()
-    np.savez(f / "noise_nrec1" / ".pcg_batch_0000_0003.npz", iteration=np.array(14))
+    np.savez(f / "noise_nrec1" / ".pcg_batch_0000_0003.npz", iteration=np.array(14),
+             h_time=np.array([100.0, 300.0, 200.0, 290.0]))
+    # a realisation done by a version that records its cost (16 s in a batch of 4)
+    np.savez(f / "noise_nrec1" / "noise_0015.npz", seconds=np.array(16.0),
+             batch=np.array(4))
     np.savez(f / ".pcg_sky_cmb_nrec1.npz", iteration=np.array(120))
     key = _binning_key(small_config(), CASES[1], [])
     np.savez(f / "case1" / ".spectra_partial.npz", key=np.array(key), k=np.arange(5),
@@ -197,7 +201,10 @@ def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     assert main(["fit", "--small", "--case", "1", "--out", str(tmp_path / "mc"),
                  "--dry-run", "--set", "mapmaking.batch=4"]) == 0
     text = capsys.readouterr().out
-    assert ".pcg_batch_0000_0003.npz: PCG checkpoint at iteration 14" in text
+    assert (".pcg_batch_0000_0003.npz: PCG checkpoint at iteration 14 after 5 min of PCG"
+            in text)
+    assert ("noise_0015.npz, the newest here, records 16.0 s per realisation (a batch of 4):"
+            " about 4 min for the 15 to compute at that rate") in text
     assert ("case 1: sky reconstruction sky_cmb_nrec1.npz: to finish, PCG checkpoint at "
             "iteration 120") in text
     assert "case 1: spectra: 5 of 16 realisations done, 11 to compute" in text

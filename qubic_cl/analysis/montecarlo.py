@@ -44,7 +44,7 @@ from ..mapmaking.deflation import Recycler
 
 __all__ = ["realization_seeds", "noise_config", "run_noise_realizations",
            "load_realizations", "noise_maps", "check_output_folder", "pcg_summary",
-           "pcg_text", "interrupted_batch"]
+           "pcg_text", "interrupted_batch", "batch_seconds", "recorded_cost"]
 
 
 def realization_seeds(seed: int, k: int) -> tuple:
@@ -132,12 +132,13 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
         if not parallel.is_file(recycle.path):
             log(f"  deflation: {nvec} Ritz vectors from the solve of realisation 0")
             c0 = noise_config(cfg, 0)
+            t = time.perf_counter()
             with parallel.using(comm):
                 rec0 = simulate_and_reconstruct(
                     c0, recycle=recycle, comm=comm,
                     heartbeat=None if progress else _heartbeat(log, [0]))[1]
                 if 0 in todo:
-                    _save_realization(paths[0], c0, rec0)
+                    _save_realization(paths[0], c0, rec0, time.perf_counter() - t, 1)
             todo = [k for k in todo if k != 0]
             comm.barrier()
     bar = tqdm(total=len(todo), desc="noise realisations", unit="real",
@@ -162,14 +163,17 @@ def run_noise_realizations(cfg, nreal: int, out, progress: bool = True, log=prin
                                                       comm=group, heartbeat=beat)
             if ckpt is not None and group.is_root:
                 ckpt.unlink(missing_ok=True)
+            dt = time.perf_counter() - t
+            total = batch_seconds(dt, recs)
             for k, c, rec in zip(chunk, cfgs, recs):
-                _save_realization(paths[k], c, rec)
+                _save_realization(paths[k], c, rec, total / len(chunk), len(chunk))
         bar.update(len(chunk))
-        dt = time.perf_counter() - t
+        earlier = (f"; {total:.0f} s in all with the earlier runs of this batch, "
+                   f"{total / len(chunk):.1f} s each" if total > dt else "")
         log(f"  realisations {chunk[0]}-{chunk[-1]}"
             f"{f' (group 0 of {ngroups})' if ngroups > 1 else ''}: {dt:.0f} s "
             f"({dt / len(chunk):.1f} s each; PCG {recs[0].timings.get('pcg', 0.0):.0f} s, "
-            f"{max(r.niter for r in recs)} iterations)")
+            f"{max(r.niter for r in recs)} iterations{earlier})")
     bar.close()
     comm.barrier()                                 # every file is written before any read
     if todo:
@@ -201,14 +205,43 @@ def _heartbeat(log, chunk):
     return lambda line: log(f"  {name}, {line.strip()}")
 
 
-def _save_realization(path, c, rec):
-    """One realisation's file: its maps and seeds, and how far its PCG went (niter,
-    converged, the final relative residual ‖r‖/‖b‖ and the tolerance asked)."""
+def batch_seconds(dt: float, recs) -> float:
+    """Wall seconds of a batch over all the runs that solved it: ``dt``, this run's, plus
+    the PCG time of earlier runs that a resumed solve's history carries (its times
+    continue those of the checkpoint; what a kill lost after the last checkpoint is not
+    counted)."""
+    pcg_all = max((r.history[-1]["time"] for r in recs if r.history), default=0.0)
+    pcg_run = max((r.timings.get("pcg", 0.0) for r in recs), default=0.0)
+    return dt + max(pcg_all - pcg_run, 0.0)
+
+
+def _save_realization(path, c, rec, seconds: float, batch: int):
+    """One realisation's file: its maps and seeds, how far its PCG went (niter,
+    converged, the final relative residual ‖r‖/‖b‖ and the tolerance asked), and what it
+    cost: ``seconds``, the wall time of its batch (all runs, :func:`batch_seconds`) over
+    ``batch``, the realisations solved together."""
     from ..io import save_npz
     save_npz(path, maps=rec.maps.astype(np.float32), seenpix=rec.seenpix, nus=rec.nus,
              fwhm=rec.fwhm, seed_noise=c.noise.seed, seed_planck=c.mapmaking.seed_planck,
              niter=rec.niter, converged=rec.converged, residual=rec.final_residual,
-             tol=c.mapmaking.tol)
+             tol=c.mapmaking.tol, seconds=float(seconds), batch=int(batch))
+
+
+def recorded_cost(folder) -> dict | None:
+    """The cost the newest realisation file of ``folder`` that records one gives
+    (``seconds`` per realisation amortised over its ``batch``, and its ``file``), or None
+    (no file, or none written by a version that records it)."""
+    files = sorted(Path(folder).glob("noise_[0-9]*.npz"), key=lambda p: p.stat().st_mtime,
+                   reverse=True) if Path(folder).is_dir() else []
+    for p in files:
+        try:
+            with np.load(p) as f:
+                if "seconds" in f.files and "batch" in f.files:
+                    return {"seconds": float(f["seconds"]), "batch": int(f["batch"]),
+                            "file": p.name}
+        except (OSError, ValueError):       # damaged: the run itself says so
+            continue
+    return None
 
 
 def _harvest(cfg) -> int:
@@ -222,12 +255,14 @@ def load_realizations(paths) -> dict:
     """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm,
     seed_planck (nreal,) (the external data's noise seed of each realisation), and the
     PCG record of each: niter (nreal,) int, converged (nreal,) bool, residual and tol
-    (nreal,) float (the final ‖r‖/‖b‖ and the tolerance asked; NaN in files written
-    before they were stored)."""
+    (nreal,) float (the final ‖r‖/‖b‖ and the tolerance asked), seconds (nreal,) float
+    (wall seconds per realisation of its batch) and batch (nreal,) int (its size); NaN,
+    or 0 for batch, in files written before they were stored."""
     paths = list(paths)
     if not paths:
         raise ValueError("paths: no realisation files")
-    maps, seeds, pcg = [], [], {k: [] for k in ("niter", "converged", "residual", "tol")}
+    keys = ("niter", "converged", "residual", "tol", "seconds", "batch")
+    maps, seeds, pcg = [], [], {k: [] for k in keys}
     for p in paths:
         f = load_npz(p, hint="delete it and run the same command again to recompute it")
         missing = {"maps", "seed_planck", "seenpix", "nus", "fwhm"} - set(f)
@@ -236,35 +271,44 @@ def load_realizations(paths) -> dict:
         maps.append(f["maps"])
         seeds.append(int(f["seed_planck"]))
         seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
-        for k, missing_value in (("niter", -1), ("converged", False), ("residual", np.nan),
-                                 ("tol", np.nan)):
+        for k, missing_value in zip(keys, (-1, False, np.nan, np.nan, np.nan, 0)):
             pcg[k].append(f[k][()] if k in f else missing_value)
+    types = dict(niter=int, converged=bool, residual=float, tol=float, seconds=float,
+                 batch=int)
     return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
-                seed_planck=np.array(seeds), niter=np.array(pcg["niter"], int),
-                converged=np.array(pcg["converged"], bool),
-                residual=np.array(pcg["residual"], float), tol=np.array(pcg["tol"], float))
+                seed_planck=np.array(seeds),
+                **{k: np.array(pcg[k], types[k]) for k in keys})
 
 
 def pcg_summary(data: dict) -> dict:
     """How far the PCGs of stacked realisations (:func:`load_realizations`) went: nreal,
     iterations (min, max), the largest final relative residual and tolerance (None when
-    not recorded), and the indices of the realisations that did not converge."""
+    not recorded), the indices of the realisations that did not converge, and the mean
+    wall seconds per realisation over those that record it (``seconds``, with how many
+    in ``seconds_n``; None when none does)."""
     res, tol = data["residual"], data["tol"]
+    sec = np.asarray(data.get("seconds", []), float)
+    sec = sec[np.isfinite(sec)]
     return {"nreal": int(len(data["niter"])),
             "niter_min": int(data["niter"].min()), "niter_max": int(data["niter"].max()),
             "residual_max": float(np.nanmax(res)) if np.isfinite(res).any() else None,
             "tol": float(np.nanmax(tol)) if np.isfinite(tol).any() else None,
-            "not_converged": [int(k) for k in np.flatnonzero(~data["converged"])]}
+            "not_converged": [int(k) for k in np.flatnonzero(~data["converged"])],
+            "seconds": float(sec.mean()) if sec.size else None, "seconds_n": int(sec.size)}
 
 
 def pcg_text(summary: dict) -> str:
     """:func:`pcg_summary` in words: '35–41 iterations, final ‖r‖/‖b‖ ≤ 9.83e-05
-    (tol 1e-04)', then '; WARNING: 2 did not reach the tolerance (realisations 0, 1)'
-    when some stopped at maxiter."""
+    (tol 1e-04)', then ', 35.1 s per realisation' (the mean of those that record it)
+    and '; WARNING: 2 did not reach the tolerance (realisations 0, 1)' when some
+    stopped at maxiter."""
     bad, res = summary["not_converged"], summary["residual_max"]
+    sec, nsec = summary.get("seconds"), summary.get("seconds_n", 0)
     return (f"{summary['niter_min']}–{summary['niter_max']} iterations"
             + (f", final ‖r‖/‖b‖ ≤ {res:.2e} (tol {summary['tol']:.0e})" if res is not None
                else "")
+            + (f", {sec:.1f} s per realisation" + (f" (mean of the {nsec} that record it)"
+               if nsec < summary["nreal"] else "") if sec is not None else "")
             + (f"; WARNING: {len(bad)} did not reach the tolerance (realisations "
                f"{', '.join(map(str, bad[:10]))}{', ...' if len(bad) > 10 else ''})"
                if bad else ""))

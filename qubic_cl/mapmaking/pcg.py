@@ -26,8 +26,8 @@ import numpy as np
 from ..io import InputFileError
 from .heartbeat import resumed_at
 
-__all__ = ["pcg", "PCGResult", "checkpoint_iteration", "load_checkpoint", "rhs_fingerprint",
-           "pack_histories", "unpack_histories"]
+__all__ = ["pcg", "PCGResult", "checkpoint_iteration", "checkpoint_seconds", "load_checkpoint",
+           "rhs_fingerprint", "pack_histories", "unpack_histories"]
 
 
 @dataclass
@@ -90,6 +90,17 @@ def checkpoint_iteration(path: Path) -> int | None:
         return int(np.max(load_checkpoint(path, ("iteration",))["iteration"]))
     except (InputFileError, OSError):
         return None
+
+
+def checkpoint_seconds(path: Path) -> float | None:
+    """The PCG wall seconds the checkpoint ``path`` holds (its history's latest time,
+    summed over the runs that made it); None if it is damaged, not a checkpoint, or
+    has no history yet."""
+    try:
+        t = load_checkpoint(path, ("h_time",))["h_time"]
+    except (InputFileError, OSError):
+        return None
+    return float(np.max(t)) if np.size(t) else None
 
 
 def pack_histories(histories) -> dict:

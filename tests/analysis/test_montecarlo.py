@@ -11,6 +11,7 @@ from qubic_cl.analysis.montecarlo import (
     run_noise_realizations,
 )
 from qubic_cl.config import SimulationConfig
+from qubic_cl.mapmaking.pcg import checkpoint_seconds
 
 
 def tiny():
@@ -51,10 +52,16 @@ def test_resume_never_recomputes(tmp_path, solver):
     assert np.all(data["converged"]) and np.all(data["niter"] > 0)
     assert np.all(data["tol"] == 1e-8) and np.all(data["residual"] < 1e-8)
     assert pcg_summary(data)["not_converged"] == []
+    # each file records its cost: seconds per realisation of its batch, and the batch
+    assert list(data["batch"]) == [1, 1] and np.all(data["seconds"] > 0)
     # a fresh run of realisation 1 alone reproduces it exactly
     other = tmp_path / "again"
     run_noise_realizations(cfg, 2, other, progress=False, log=lambda *a: None)
-    again = load_realizations([other / "noise_0001.npz"])["maps"][0]
+    both = load_realizations([other / "noise_0000.npz", other / "noise_0001.npz"])
+    assert list(both["batch"]) == [2, 2]                 # solved together: one shared cost
+    assert both["seconds"][0] == both["seconds"][1] > 0
+    assert pcg_summary(both)["seconds"] == both["seconds"][0]
+    again = both["maps"][1]
     sp = data["seenpix"]
     if solver == "independent":
         assert np.array_equal(again, data["maps"][1])
@@ -73,17 +80,25 @@ def test_pcg_record_of_files_without_it_and_unconverged_solves(tmp_path):
     cfg.mapmaking.mc_tol, cfg.mapmaking.maxiter = 1e-12, 3
     paths = run_noise_realizations(cfg, 2, tmp_path, progress=False, log=lambda *a: None)
     with np.load(paths[1]) as f:
-        old = {k: f[k] for k in f.files if k not in ("residual", "tol")}
+        old = {k: f[k] for k in f.files if k not in ("residual", "tol", "seconds", "batch")}
     np.savez(paths[1], **old)
     data = load_realizations(paths)
     assert not data["converged"].any() and list(data["niter"]) == [3, 3]
     assert data["residual"][0] > 1e-12 and np.isnan(data["residual"][1])
     assert np.isnan(data["tol"][1])
+    assert np.isnan(data["seconds"][1]) and list(data["batch"]) == [2, 0]
     g = pcg_summary(data)
     assert g["not_converged"] == [0, 1] and g["residual_max"] == data["residual"][0]
+    assert g["seconds"] == data["seconds"][0] and g["seconds_n"] == 1
     logs = []
     _log_pcg(g, logs.append)
     assert "WARNING: 2 did not reach the tolerance (realisations 0, 1)" in logs[0]
+    assert f"{g['seconds']:.1f} s per realisation (mean of the 1 that record it)" in logs[0]
+    # the dry-run's estimate reads the newest file that records a cost
+    from qubic_cl.analysis.montecarlo import recorded_cost
+    assert recorded_cost(tmp_path) == {"seconds": data["seconds"][0], "batch": 2,
+                                       "file": "noise_0000.npz"}
+    assert recorded_cost(tmp_path / "nothing") is None
 
 
 def test_quiet_monte_carlo_logs_a_pcg_heartbeat(tmp_path, monkeypatch):
@@ -147,12 +162,25 @@ def test_killed_single_realisation_resumes_from_its_checkpoint(tmp_path, monkeyp
         run_noise_realizations(cfg, 1, tmp_path / "a", progress=False, log=kill)
     assert (tmp_path / "a" / ".pcg_0000.npz").is_file()
     assert not (tmp_path / "a" / "noise_0000.npz").exists()
-    (p,) = run_noise_realizations(cfg, 1, tmp_path / "a", progress=False, log=lambda *a: None)
+    before = checkpoint_seconds(tmp_path / "a" / ".pcg_0000.npz")
+    assert before > 0
+    logs = []
+    (p,) = run_noise_realizations(cfg, 1, tmp_path / "a", progress=False, log=logs.append)
     assert not (tmp_path / "a" / ".pcg_0000.npz").exists()
-    (q,) = run_noise_realizations(cfg, 1, tmp_path / "b", progress=False, log=lambda *a: None)
+    fresh = []
+    (q,) = run_noise_realizations(cfg, 1, tmp_path / "b", progress=False, log=fresh.append)
     a, b = load_realizations([p]), load_realizations([q])
     assert a["niter"][0] == b["niter"][0] > 5
     np.testing.assert_array_equal(a["maps"], b["maps"])
+    # the resumed file's cost counts the killed run's PCG time too, and the log says so
+    done = [x for x in logs if x.startswith("  realisations 0-0: ")]
+    assert len(done) == 1 and "in all with the earlier runs of this batch" in done[0]
+    this_run = float(done[0].split(": ")[1].split(" s ")[0])
+    assert a["seconds"][0] >= before
+    assert a["seconds"][0] == pytest.approx(float(done[0].split("; ")[-1].split(" s in")[0]),
+                                            abs=0.5)
+    assert a["seconds"][0] > this_run - 0.5
+    assert not any("in all with the earlier runs" in x for x in fresh)
 
 
 def test_an_interrupted_batch_keeps_its_size(tmp_path):
