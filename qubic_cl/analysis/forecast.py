@@ -14,15 +14,16 @@ already there (a killed run resumes; nothing finished is recomputed):
 * ``case<N>/spectra.npz``: NaMaster BB cross-spectra (spec 8.1–8.2) of the signal maps
   (sky + noise k) and of the noise maps, for every realisation k, with the C1-apodised
   patch mask and the beam equalisation of ``spectra.CrossSpectra``; workspaces cached in
-  ``workspaces/``. Each realisation's row carries the fingerprint of its maps, and rows
-  whose maps changed since are recomputed.
+  ``workspaces/``. Each realisation's row carries the fingerprint of its maps (rows
+  whose maps changed since are recomputed) and the seconds it took.
 * ``case<N>/fit.json``, ``chain.npz``, ``triangle.png``, ``spectra.png``: the likelihood
   (spec 8.4): data = mean signal spectra − mean noise spectra, covariance, emcee
   posterior and Fisher σ from the same covariance; ``fit.json`` ``"warnings"``: the
   sanity checks of ``analysis.diagnostics`` (posterior at a prior edge, χ² at the best
-  fit far from ndof, chain too short), also logged.
-* ``report.md`` and ``forecast.json`` (``analysis.report``): the table of σ(r) per case
-  and their ordering.
+  fit far from ndof, chain too short), also logged; ``"stage_seconds"``: the wall time
+  of each stage, summed over the runs that made its files (:func:`stage_seconds`).
+* ``report.md`` and ``forecast.json`` (``analysis.report``): the table of σ(r) per case,
+  their ordering and the wall time of each stage.
 * ``noise_nrec<n>/noise_budget.md`` and ``noise_budget.json`` (``analysis.noise_budget``):
   NEP → NET → the depth of an ideal imager against the measured depth and N_ℓ^BB of the
   noise maps (the N_ℓ^BB are the auto-spectra of the case spectra above, not recomputed);
@@ -67,7 +68,7 @@ from .. import folders, parallel, provenance
 from ..io import load_npz
 from ..mapmaking.pcg import checkpoint_iteration
 from .cases import CASES, PAPER_SIGMA_R, case_config, fiducial, parameter_config
-from .montecarlo import check_output_folder, noise_maps
+from .montecarlo import batch_seconds, check_output_folder, noise_maps
 from .report import write_report
 
 __all__ = ["case_likelihood", "run_forecast", "sky_record", "sky_warnings", "stage_status"]
@@ -135,16 +136,19 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
         # no progress bars; a PCG line now and then (a full-scale solve takes minutes)
         _, rec = simulate_and_reconstruct(c, checkpoint=ckpt, heartbeat=lambda line: log(
             f"  sky reconstruction ({path.name}), {line.strip()}"))
+        dt = time.perf_counter() - t
+        seconds = batch_seconds(dt, [rec])              # with the earlier runs' PCG time
         save_npz(path, maps=rec.maps, true_maps=rec.true_maps, nus=rec.nus, fwhm=rec.fwhm,
                  bands=rec.bands, seenpix=rec.seenpix, coverage=rec.coverage,
                  niter=rec.niter, converged=rec.converged, residual=rec.final_residual,
-                 tol=c.mapmaking.tol)
+                 tol=c.mapmaking.tol, seconds=seconds)
         if parallel.current().is_root:
             ckpt.unlink(missing_ok=True)
         log(f"  sky reconstruction ({path.name}): {rec.niter} PCG iterations, "
             f"‖r‖/‖b‖ = {rec.final_residual:.2e} (tol {c.mapmaking.tol:.0e}, "
             f"{'converged' if rec.converged else 'NOT converged: stopped at mapmaking.maxiter'}"
-            f"), {time.perf_counter() - t:.0f} s")
+            f"), {dt:.0f} s" + (f" ({seconds:.0f} s with the earlier runs of this solve)"
+                                if seconds > dt else ""))
     else:
         log(f"  sky reconstruction {path.name}: already done, reused")
     sky = load_npz(path, hint=RECOMPUTE)
@@ -154,13 +158,14 @@ def _sky_reconstruction(cfg, case, out, log) -> dict:
 
 def sky_record(sky, path) -> dict:
     """How far a sky reconstruction's PCG went (``fit.json`` key ``sky_reconstruction``):
-    file, niter, converged, final ‖r‖/‖b‖ and tol (None in files written before they
-    were stored)."""
+    file, niter, converged, final ‖r‖/‖b‖, tol and the wall seconds it took, with its
+    earlier runs (None in files written before they were stored)."""
     def get(k, cast):
         return cast(sky[k][()]) if k in sky and np.isfinite(sky[k]).all() else None
     return {"file": Path(path).name, "niter": get("niter", int),
             "converged": None if "converged" not in sky else bool(sky["converged"]),
-            "residual": get("residual", float), "tol": get("tol", float)}
+            "residual": get("residual", float), "tol": get("tol", float),
+            "seconds": get("seconds", float)}
 
 
 def sky_warnings(record: dict) -> list[str]:
@@ -215,17 +220,18 @@ def same_binning(stored, key) -> bool:
 
 
 def _stored_spectra(stored, key) -> dict:
-    """{k: (signal, noise, fingerprint)} of the realisations in ``stored`` (a loaded
-    ``spectra.npz``, rows 0, 1, ..., or ``.spectra_partial.npz``, rows ``k``) if its key
-    is ``key`` up to n_real, else {}: upper-triangle spectra and the fingerprint of the
-    maps they were computed from (``_map_fingerprints``; 0 in files of earlier versions,
-    which did not store it)."""
+    """{k: (signal, noise, fingerprint, seconds)} of the realisations in ``stored`` (a
+    loaded ``spectra.npz``, rows 0, 1, ..., or ``.spectra_partial.npz``, rows ``k``) if
+    its key is ``key`` up to n_real, else {}: upper-triangle spectra, the fingerprint of
+    the maps they were computed from (``_map_fingerprints``) and the wall seconds they
+    took (0 and NaN in files of earlier versions, which did not store them)."""
     if stored is None or not same_binning(stored.get("key"), key):
         return {}
     ks = stored["k"] if "k" in stored else range(len(stored["noise"]))
     fps = stored["fingerprint"] if "fingerprint" in stored else np.zeros(len(ks), np.uint64)
-    return {int(k): (s, n, np.uint64(f))
-            for k, s, n, f in zip(ks, stored["signal"], stored["noise"], fps)}
+    sec = stored["seconds"] if "seconds" in stored else np.full(len(ks), np.nan)
+    return {int(k): (s, n, np.uint64(f), float(t))
+            for k, s, n, f, t in zip(ks, stored["signal"], stored["noise"], fps, sec)}
 
 
 def _map_fingerprints(noise, sky, nreal: int) -> np.ndarray:
@@ -248,14 +254,15 @@ def _current(rows: dict, fingerprints) -> tuple[dict, set]:
     """``rows`` (``_stored_spectra``) split into those still valid for this run's maps
     and the set of realisations k < n_real whose stored fingerprint is not that of
     their map now (0, not stored, counts as the same)."""
-    stale = {k for k, (_, _, f) in rows.items()
+    stale = {k for k, (_, _, f, _) in rows.items()
              if k < len(fingerprints) and f and f != fingerprints[k]}
     return {k: v for k, v in rows.items() if k not in stale}, stale
 
 
 def _first_realisations(sp: dict, nreal: int, key: str) -> dict:
     """The spectra ``sp`` of a run with more realisations, cut to the first ``nreal``."""
-    cut = {n: sp[n][:nreal] for n in ("signal", "noise", "fingerprint") if n in sp}
+    cut = {n: sp[n][:nreal] for n in ("signal", "noise", "fingerprint", "seconds")
+           if n in sp}
     return dict(sp, key=key, **cut)
 
 
@@ -349,6 +356,7 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
     for i in range(0, len(todo), comm.size):
         mine = {}
         for k in todo[i:i + comm.size][comm.rank:comm.rank + 1]:
+            tk = time.perf_counter()
             n = noise["maps"][k].astype(np.float64)
             s = sky["maps"] + n
             if channels:
@@ -356,14 +364,15 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
                                for ch in channels])
                 n = np.concatenate([n, pn])
                 s = np.concatenate([s, psky + pn])
-            mine[k] = (upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n)),
-                       fingerprints[k])
+            signal, nspec = upper_triangle(cs.compute(s)), upper_triangle(cs.compute(n))
+            mine[k] = (signal, nspec, fingerprints[k], time.perf_counter() - tk)
         for part in comm.allgather(mine):
             done.update(part)
         ks = sorted(done)
         save_npz(partial, key=key, k=np.array(ks), signal=np.array([done[k][0] for k in ks]),
                  noise=np.array([done[k][1] for k in ks]),
-                 fingerprint=np.array([done[k][2] for k in ks], np.uint64))
+                 fingerprint=np.array([done[k][2] for k in ks], np.uint64),
+                 seconds=np.array([done[k][3] for k in ks], float))
         bar.update(min(comm.size, len(todo) - i))
     bar.close()
     S = [done[k][0] for k in range(a.nreal)]
@@ -373,7 +382,9 @@ def _case_spectra(cfg, case, out, noise, sky, progress, log) -> dict:
              [f"Planck {c} GHz" for c in channels]
     res = dict(key=key, ell_eff=binning.ell_eff, delta_ell=float(a.nlb), nus=nus,
                fwhm_deg=np.array(fwhm), labels=np.array(labels), signal=np.array(S),
-               noise=np.array(N), fingerprint=fingerprints, fsky=effective_fsky(mask),
+               noise=np.array(N), fingerprint=fingerprints,
+               seconds=np.array([done[k][3] for k in range(a.nreal)], float),
+               fsky=effective_fsky(mask),
                mask=mask.astype(np.float32))
     save_npz(path, **res)
     if comm.is_root and max(done) < a.nreal:
@@ -441,9 +452,29 @@ def case_likelihood(cfg, case, sp, log=lambda *a: None) -> dict:
                 data=data, cov=cov, icov=icov, fsky=fsky, nclip=nclip)
 
 
-def _fit_case(cfg, case, sp, out, log, sky: dict | None = None) -> dict:
+def stage_seconds(noise: dict, sky: dict, sp: dict) -> dict:
+    """The wall seconds of a case's stages that its files record (``fit.json`` key
+    ``stage_seconds``, with ``mcmc`` added by the fit), each summed over all the runs
+    that made it: ``noise`` (the sum over the realisations of their ``seconds``, the
+    batch's wall time shared out) and ``spectra`` (the sum over their rows), with how
+    many of the n_real record it (``noise_recorded``, ``spectra_recorded``: files of
+    earlier versions do not, and then the sum is of those that do; None when none
+    does), and ``sky_reconstruction`` (None in files of earlier versions)."""
+    out = {}
+    for name, sec in (("noise", noise.get("seconds")), ("spectra", sp.get("seconds"))):
+        sec = np.asarray([] if sec is None else sec, float)
+        ok = np.isfinite(sec)
+        out[name] = float(sec[ok].sum()) if ok.any() else None
+        out[f"{name}_recorded"] = int(ok.sum())
+    out["sky_reconstruction"] = (sky.get("record") or {}).get("seconds")
+    return out
+
+
+def _fit_case(cfg, case, sp, out, log, sky: dict | None = None,
+              stages: dict | None = None) -> dict:
     """Likelihood, emcee posterior and Fisher σ of one case; writes its outputs. ``sky``:
-    the record of its sky reconstruction (:func:`sky_record`)."""
+    the record of its sky reconstruction (:func:`sky_record`); ``stages``: the wall
+    seconds of the stages before the fit (:func:`stage_seconds`)."""
     from .. import plots
     from ..io import save_npz, save_text
     from .diagnostics import (
@@ -522,6 +553,7 @@ def _fit_case(cfg, case, sp, out, log, sky: dict | None = None) -> dict:
         "autocorr_time": [float(x) for x in res.autocorr_time],
         "kept_steps_over_tau": steps_over_tau(kept, res.autocorr_time),
         "mcmc_seconds": t_mcmc, "paper_sigma_r": PAPER_SIGMA_R[case.number],
+        "stage_seconds": dict(stages or {}, mcmc=t_mcmc),
         "warnings": warnings,
         "provenance": provenance.record(cfg),
     }
@@ -643,7 +675,8 @@ def run_forecast(cfg, cases=(1, 2, 3, 4), out=None, progress: bool = True,
             sky = _sky_reconstruction(cfg, case, out, log)
             sp = _case_spectra(cfg, case, out, noise[nrec], sky, progress, log)
             noise_spectra.setdefault(nrec, (c, sp))
-            results[c] = _fit_case(cfg, case, sp, out, log, sky["record"])
+            results[c] = _fit_case(cfg, case, sp, out, log, sky["record"],
+                                   stage_seconds(noise[nrec], sky, sp))
         for nrec, (c, sp) in sorted(noise_spectra.items()):
             _write_budget(cfg, nrec, noise[nrec], c, sp, out, log)
         report = write_report(cfg, out)

@@ -1,5 +1,6 @@
 """The forecast report: ``report.md`` (the table of σ(r) per case, the configuration, each
-case's warnings and the ordering of the cases against the paper's) and ``forecast.json``
+case's warnings, the ordering of the cases against the paper's and the wall time of each
+stage) and ``forecast.json``
 (every case's fit summary), from the ``case<N>/fit.json`` files of a forecast folder."""
 from __future__ import annotations
 
@@ -22,6 +23,38 @@ def _bounded(fit: dict) -> bool:
     if "prior_edges" in fit:
         return bool(fit["prior_edges"]) or bool(fit.get("chi2_negative"))
     return any("prior edge" in x or "negative χ²" in x for x in fit.get("warnings") or [])
+
+
+def _duration(seconds, recorded=None, nreal=None) -> str:
+    """A table cell: '3516 s (0.98 h)', with '(n of N recorded)' for a partial record."""
+    if seconds is None:
+        return "-"
+    text = f"{seconds:.0f} s" + (f" ({seconds / 3600:.2f} h)" if seconds >= 3600 else "")
+    return text + (f", {recorded} of {nreal} recorded" if recorded is not None
+                   and nreal is not None and recorded < nreal else "")
+
+
+def _stage_lines(fits: dict, nreal: int) -> list[str]:
+    """The section 'Wall time of each stage' from the fits' ``stage_seconds`` (none
+    when no fit.json records it)."""
+    rows = {c: f["stage_seconds"] for c, f in fits.items() if f.get("stage_seconds")}
+    if not rows:
+        return []
+    lines = ["## Wall time of each stage", "",
+             "Summed over all the runs that made each file (a killed run's time after its "
+             "last checkpoint is not counted). The noise realisations and the sky "
+             "reconstruction are shared by the cases of the same nrec and sky; the "
+             "spectra are those of the realisations, without the NaMaster workspaces "
+             "(computed once, cached).", "",
+             "| case | noise realisations | sky reconstruction | spectra | MCMC |",
+             "|---|---|---|---|---|"]
+    for c, st in rows.items():
+        n = fits[c].get("nreal", nreal)
+        lines.append(f"| {c} | {_duration(st.get('noise'), st.get('noise_recorded'), n)} | "
+                     f"{_duration(st.get('sky_reconstruction'))} | "
+                     f"{_duration(st.get('spectra'), st.get('spectra_recorded'), n)} | "
+                     f"{_duration(st.get('mcmc'))} |")
+    return lines + [""]
 
 
 def write_report(cfg, out) -> Path:
@@ -91,6 +124,7 @@ def write_report(cfg, out) -> Path:
                          f"negative χ² (see the warnings): {'its' if one else 'their'} MCMC "
                          "σ(r) says nothing about the data, and neither does this ordering.")
         lines.append("")
+    lines += _stage_lines(fits, a.nreal)
     lines += ["Per case: `case<N>/fit.json` (posterior summary, Fisher σ, diagnostics), "
               "`chain.npz`, `triangle.png` (posterior with Fisher ellipses), `spectra.png` "
               "(debiased data, 1σ errors and the fiducial model), `spectra.npz` (spectra of "

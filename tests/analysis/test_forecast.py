@@ -40,9 +40,9 @@ def test_chain_writes_every_output(forecast):
         for name in ("spectra.npz", "fit.json", "chain.npz", "triangle.png", "spectra.png"):
             assert (out / f"case{c}" / name).is_file()
     report = (out / "report.md").read_text()
-    rows = [ln.split(" | ")[0] for ln in report.splitlines()
-            if ln.startswith("| ") and "---" not in ln]
-    assert rows[1:] == ["| 1", "| 4"]
+    table = report.split("| case | sky and data |")[1].split("\n\n")[0]   # σ(r) table
+    rows = [ln.split(" | ")[0] for ln in table.splitlines()[1:] if "---" not in ln]
+    assert rows == ["| 1", "| 4"]
     assert "## Warnings" in report and "- case 1: " in report and "- case 4: " in report
     for c in (1, 4):
         fit = json.loads((out / f"case{c}" / "fit.json").read_text())
@@ -60,6 +60,19 @@ def test_chain_writes_every_output(forecast):
         assert len(fit["prior_edges"]) == sum("prior edge" in w for w in fit["warnings"])
         assert all(e["name"] in fit["free"] and e["edge"] in ("lower", "upper")
                    for e in fit["prior_edges"])
+        # the wall time of each stage, from what the files record
+        st = fit["stage_seconds"]
+        assert st["noise_recorded"] == st["spectra_recorded"] == cfg.analysis.nreal
+        assert min(st["noise"], st["sky_reconstruction"], st["spectra"], st["mcmc"]) > 0
+        assert st["sky_reconstruction"] == sky["seconds"] and st["mcmc"] == fit["mcmc_seconds"]
+        nrec = case_config(cfg, CASES[c]).bands.nrec
+        noise = [np.load(p)["seconds"] for p in sorted(out.glob(f"noise_nrec{nrec}/*.npz"))]
+        assert st["noise"] == pytest.approx(sum(noise), rel=1e-12)
+        with np.load(out / f"case{c}" / "spectra.npz") as f:
+            assert st["spectra"] == pytest.approx(f["seconds"].sum(), rel=1e-12)
+    assert "## Wall time of each stage" in report
+    assert len([ln for ln in report.splitlines() if ln.startswith(("| 1 | ", "| 4 | "))
+                and ln.endswith(" s |")]) == 2
     summary = json.loads((out / "forecast.json").read_text())
     assert set(summary["cases"]) == {"1", "4"} and summary["ordering"] is None
 
@@ -289,7 +302,7 @@ def test_sky_reconstruction_stopped_by_maxiter_warns(tmp_path):
     save_npz(path, niter=500, converged=False, residual=1.1e-6, tol=1e-8)
     rec = sky_record(dict(np.load(path)), path)
     assert rec == {"file": path.name, "niter": 500, "converged": False,
-                   "residual": 1.1e-6, "tol": 1e-8}
+                   "residual": 1.1e-6, "tol": 1e-8, "seconds": None}
     (w,) = sky_warnings(rec)
     assert "sky_cmb_dust_nrec2.npz stopped at 500 PCG iterations" in w
     assert "‖r‖/‖b‖ = 1.10e-06 against tol 1e-08" in w
@@ -334,9 +347,13 @@ def test_killed_sky_reconstruction_resumes_from_its_checkpoint(tmp_path, monkeyp
     # iterations 1-6 are not redone, and the heartbeat counts the solve's iterations
     assert "iteration 7 of at most" in beats[0] and "(resumed at 6)" in beats[0]
     assert not ckpt.exists() and sky["record"]["converged"]
+    # its wall time counts the killed run's PCG time too
+    assert any("with the earlier runs of this solve" in x for x in logs)
     fresh = tmp_path / "fresh"
     fresh.mkdir()
-    ref = _sky_reconstruction(cfg, CASES[1], fresh, lambda *a: None)
+    ref_logs = []
+    ref = _sky_reconstruction(cfg, CASES[1], fresh, ref_logs.append)
+    assert not any("earlier runs" in x for x in ref_logs) and ref["record"]["seconds"] > 0
     assert int(sky["niter"]) == int(ref["niter"])
     np.testing.assert_array_equal(sky["maps"], ref["maps"])
 
@@ -362,7 +379,7 @@ def test_killed_spectra_resume_from_the_realisations_done(forecast, tmp_path, mo
     out = tmp_path / "run" / "forecast" / "case1"
     assert (out / ".spectra_partial.npz").is_file() and not (out / "spectra.npz").exists()
     part = np.load(out / ".spectra_partial.npz")
-    assert list(part["k"]) == [0, 1]
+    assert list(part["k"]) == [0, 1] and np.all(part["seconds"] > 0)
     calls.clear()
     monkeypatch.setattr(CrossSpectra, "compute", lambda self, maps: (calls.append(1),
                                                                      compute(self, maps))[1])
@@ -374,6 +391,8 @@ def test_killed_spectra_resume_from_the_realisations_done(forecast, tmp_path, mo
     got, ref = np.load(out / "spectra.npz"), np.load(ref_out / "case1" / "spectra.npz")
     for name in ("signal", "noise"):
         np.testing.assert_allclose(got[name], ref[name], rtol=1e-10, atol=0)
+    # the rows reused keep the time they took in the killed run
+    np.testing.assert_array_equal(got["seconds"][:2], part["seconds"])
 
 
 def test_spectra_reused_when_nreal_changes(forecast, tmp_path, monkeypatch):
