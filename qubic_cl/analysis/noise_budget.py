@@ -171,13 +171,21 @@ def noise_bb_spectra(cfg, realisations, cache_dir=None) -> dict:
     return {"ell_eff": binning.ell_eff, "bb": bb, "source": "computed (NaMaster)"}
 
 
-def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int) -> dict | None:
+def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int,
+                           noise: dict | None = None) -> dict | None:
     """The noise BB auto-spectra of the first ``nmaps`` (QUBIC) maps from a forecast
     case of ``nrec`` maps per band already in ``out`` (``case<N>/spectra.npz`` with the
-    current binning and at least ``nreal`` realisations: the first ``nreal``), or None."""
+    current binning and at least ``nreal`` realisations: the first ``nreal``), or None.
+
+    noise : the realisations the budget is of (``montecarlo.load_realizations``). When
+        given, a case whose rows carry the fingerprint of their maps is used only if
+        they are those of these noise maps and of the case's sky reconstruction in
+        ``out`` (``forecast._map_fingerprints``): spectra of noise maps recomputed since
+        (another batching) are not taken for these maps'. Files of earlier versions,
+        without fingerprints, are trusted."""
     from ..io import load_npz
     from .cases import CASES, case_config
-    from .forecast import _binning_key, same_binning
+    from .forecast import _binning_key, _map_fingerprints, _sky_path, same_binning
     from .spectra import spectrum_pairs
     for number, case in CASES.items():
         if case_config(cfg, case).bands.nrec != nrec:
@@ -192,13 +200,21 @@ def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int) -> dict 
             continue
         if not same_binning(sp.get("key"), _binning_key(cfg, case, channels)):
             continue
-        noise = np.asarray(sp["noise"])[:nreal]
+        nl = np.asarray(sp["noise"])[:nreal]
         ntot = len(sp["labels"])
-        if noise.shape[0] != nreal or ntot < nmaps:
+        if nl.shape[0] != nreal or ntot < nmaps:
             continue
+        if noise is not None and "fingerprint" in sp:
+            sky = _sky_path(cfg, case, out)
+            try:
+                fps = _map_fingerprints(noise, load_npz(sky), nreal)
+            except (OSError, ValueError):           # no sky file (or damaged): unverified
+                continue
+            if not np.array_equal(np.asarray(sp["fingerprint"])[:nreal], fps):
+                continue
         pairs = spectrum_pairs(ntot)
         idx = [pairs.index((i, i)) for i in range(nmaps)]
-        return {"ell_eff": np.asarray(sp["ell_eff"]), "bb": noise[:, idx],
+        return {"ell_eff": np.asarray(sp["ell_eff"]), "bb": nl[:, idx],
                 "source": f"forecast case {number} ({path.name})"}
     return None
 

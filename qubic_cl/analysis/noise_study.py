@@ -90,7 +90,7 @@ def noise_characterisation(cfg, nrecs=(2, 3, 4, 5), out=None, progress: bool = T
             # Stokes × Stokes of the same sub-band: off-diagonal blocks of R
             cross = [R[s * nmaps + i, t * nmaps + i] for i in range(nmaps)
                      for s in range(3) for t in range(s + 1, 3)]
-            spectra = forecast_noise_spectra(cfg, out, n, nmaps, maps.shape[0])
+            spectra = forecast_noise_spectra(cfg, out, n, nmaps, maps.shape[0], data)
             budget = noise_budget(cfg, data, n, spectra=spectra,
                                   cache_dir=out / "workspaces")
             files = write_noise_budget(budget, folder)

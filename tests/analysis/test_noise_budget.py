@@ -265,6 +265,21 @@ def test_forecast_spectra_are_reused(tmp_path):
     np.testing.assert_array_equal(forecast_noise_spectra(cfg, tmp_path, 1, 1, 1)["bb"],
                                   noise[:1, :1])
     assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 3) is None
+    # given the noise maps, rows that carry fingerprints are used only for their maps
+    from qubic_cl.analysis.forecast import _map_fingerprints, _sky_path
+    rel["seed_planck"] = np.array([11, 12])
+    assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 2, rel) is not None   # no prints
+    sky = {"maps": np.ones((1, 3, rel["seenpix"].size))}
+    save_npz(_sky_path(cfg, CASES[3], tmp_path), **sky)
+    save_npz(tmp_path / "case3" / "spectra.npz", fingerprint=_map_fingerprints(rel, sky, 2),
+             **sp)
+    got = forecast_noise_spectra(cfg, tmp_path, 1, 1, 2, rel)
+    np.testing.assert_array_equal(got["bb"], noise[:, :1])
+    changed = dict(rel, maps=rel["maps"] * (1 + 1e-6))          # recomputed since
+    assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 2, changed) is None
+    assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 2) is not None       # unchecked
+    _sky_path(cfg, CASES[3], tmp_path).unlink()                  # cannot be verified
+    assert forecast_noise_spectra(cfg, tmp_path, 1, 1, 2, rel) is None
     _write_budget(cfg, 1, rel, 3, sp, tmp_path, log=lambda *a: None)
     B = json.loads((tmp_path / "noise_nrec1" / BUDGET_JSON).read_text())
     np.testing.assert_allclose(B["maps"][0]["nl_bb"], noise[:, 0].mean(axis=0))
