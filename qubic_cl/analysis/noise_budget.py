@@ -180,9 +180,9 @@ def forecast_noise_spectra(cfg, out, nrec: int, nmaps: int, nreal: int,
     noise : the realisations the budget is of (``montecarlo.load_realizations``). When
         given, a case whose rows carry the fingerprint of their maps is used only if
         they are those of these noise maps and of the case's sky reconstruction in
-        ``out`` (``forecast._map_fingerprints``): spectra of noise maps recomputed since
-        (another batching) are not taken for these maps'. Files of earlier versions,
-        without fingerprints, are trusted."""
+        ``out`` (``forecast._map_fingerprints``): the spectra of noise maps recomputed
+        since (with another batching, say) are not taken for these. Files of earlier
+        versions, without fingerprints, are trusted."""
     from ..io import load_npz
     from .cases import CASES, case_config
     from .forecast import _binning_key, _map_fingerprints, _sky_path, same_binning
