@@ -364,11 +364,18 @@ def _monte_carlo_plan(cfg, nrecs, out, cases=()) -> int:
     from .analysis.forecast import stage_status
     from .analysis.montecarlo import interrupted_batch, recorded_cost
     from .config import ConfigError
+    from .folders import holder
     from .mapmaking.pcg import checkpoint_iteration, checkpoint_seconds
     from .mapmaking.pipeline import batch_size, estimate_memory
     from .simulation import estimate
     from .simulation.throughput import measure_rate
     nreal, m = cfg.analysis.nreal, cfg.mapmaking
+    busy = holder(out) if out.is_dir() else None
+    if busy is not None:
+        print(f"note: a run holds {out} now ({busy.get('command', '?')}, process "
+              f"{busy.get('pid', '?')}, since {busy.get('since', '?')}): the files below "
+              "are its progress so far; it uses cores and memory now, so H and Hᵀ time "
+              "slower here and the batch shown may be smaller than the one it solves")
     rate = measure_rate(cfg)
     print(f"H and Hᵀ timed now on {rate['device']}: {rate['H'] / 1e6:.0f} and "
           f"{rate['HT'] / 1e6:.0f} M peak evaluations/s ({rate['seconds']:.1f} s)")

@@ -197,10 +197,19 @@ def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     key = _binning_key(small_config(), CASES[1], [])
     np.savez(f / "case1" / ".spectra_partial.npz", key=np.array(key), k=np.arange(5),
              signal=np.zeros((5, 3, 4)), noise=np.zeros((5, 3, 4)))
+    # the run still at work in the folder (this process stands for it)
+    import json
+    import os
+    import socket
+    (f / ".qubic_cl.lock").write_text(json.dumps(
+        {"pid": os.getpid(), "host": socket.gethostname(), "since": "2026-12-20 07:05:39",
+         "command": "qubic-cl forecast"}))
     before = sorted(p.name for p in f.rglob("*"))
     assert main(["fit", "--small", "--case", "1", "--out", str(tmp_path / "mc"),
                  "--dry-run", "--set", "mapmaking.batch=4"]) == 0
     text = capsys.readouterr().out
+    assert (f"note: a run holds {f} now (qubic-cl forecast, process {os.getpid()}, since "
+            "2026-12-20 07:05:39)") in text
     assert (".pcg_batch_0000_0003.npz: PCG checkpoint at iteration 14 after 5 min of PCG"
             in text)
     assert ("noise_0015.npz, the newest here, records 16.0 s per realisation (a batch of 4):"
@@ -210,6 +219,9 @@ def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     assert "case 1: spectra: 5 of 16 realisations done, 11 to compute" in text
     assert sorted(p.name for p in f.rglob("*")) == before
     # another binning: the partial spectra do not count
+    (f / ".qubic_cl.lock").unlink()                          # the run has ended
     assert main(["fit", "--small", "--case", "1", "--out", str(tmp_path / "mc"),
                  "--dry-run", "--set", "analysis.nlb=10"]) == 0
-    assert "case 1: spectra of 16 realisations: to compute" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "case 1: spectra of 16 realisations: to compute" in text
+    assert "note: a run holds" not in text
