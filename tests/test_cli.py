@@ -1,4 +1,8 @@
 """The qubic-cl console script end to end on small configurations."""
+import json
+import os
+import socket
+
 import healpy as hp
 import numpy as np
 import pytest
@@ -179,8 +183,10 @@ def test_monte_carlo_dry_run_plans_and_writes_nothing(tmp_path, capsys):
 
 def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     """fit --dry-run in a folder left by killed runs: a batch's and the sky
-    reconstruction's PCG checkpoints with their iterations, and the spectra partly done
-    (this binning's key), read from the files; nothing changes in the folder."""
+    reconstruction's PCG checkpoints with their iterations (and the batch's PCG time),
+    the time left at the cost the newest realisation file records, and the spectra partly
+    done (this binning's key), read from the files; a run holding the folder is named
+    first; nothing changes in the folder."""
     import numpy as np
 
     from qubic_cl.analysis.cases import CASES, small_config
@@ -198,9 +204,6 @@ def test_forecast_dry_run_reports_the_interrupted_stages(tmp_path, capsys):
     np.savez(f / "case1" / ".spectra_partial.npz", key=np.array(key), k=np.arange(5),
              signal=np.zeros((5, 3, 4)), noise=np.zeros((5, 3, 4)))
     # the run still at work in the folder (this process stands for it)
-    import json
-    import os
-    import socket
     (f / ".qubic_cl.lock").write_text(json.dumps(
         {"pid": os.getpid(), "host": socket.gethostname(), "since": "2026-12-20 07:05:39",
          "command": "qubic-cl forecast"}))

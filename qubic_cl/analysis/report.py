@@ -26,7 +26,7 @@ def _bounded(fit: dict) -> bool:
 
 
 def _duration(seconds, recorded=None, nreal=None) -> str:
-    """A table cell: '3516 s (0.98 h)', with '(n of N recorded)' for a partial record."""
+    """A table cell: '3516 s (0.98 h)', then ', n of N recorded' for a partial record."""
     if seconds is None:
         return "-"
     text = f"{seconds:.0f} s" + (f" ({seconds / 3600:.2f} h)" if seconds >= 3600 else "")
