@@ -251,6 +251,11 @@ def _harvest(cfg) -> int:
     return max(2, min(cfg.mapmaking.maxiter, max(64, 4 * cfg.mapmaking.deflation)))
 
 
+#: what a realisation file records of its solve: {key: (value when absent, dtype)}
+_RECORD = {"niter": (-1, int), "converged": (False, bool), "residual": (np.nan, float),
+           "tol": (np.nan, float), "seconds": (np.nan, float), "batch": (0, int)}
+
+
 def load_realizations(paths) -> dict:
     """Stack realisation files: maps (nreal, nrec, 3, npix), seenpix, nus, fwhm,
     seed_planck (nreal,) (the external data's noise seed of each realisation), and the
@@ -261,8 +266,7 @@ def load_realizations(paths) -> dict:
     paths = list(paths)
     if not paths:
         raise ValueError("paths: no realisation files")
-    keys = ("niter", "converged", "residual", "tol", "seconds", "batch")
-    maps, seeds, pcg = [], [], {k: [] for k in keys}
+    maps, seeds, pcg = [], [], {k: [] for k in _RECORD}
     for p in paths:
         f = load_npz(p, hint="delete it and run the same command again to recompute it")
         missing = {"maps", "seed_planck", "seenpix", "nus", "fwhm"} - set(f)
@@ -271,13 +275,11 @@ def load_realizations(paths) -> dict:
         maps.append(f["maps"])
         seeds.append(int(f["seed_planck"]))
         seen, nus, fwhm = f["seenpix"], f["nus"], f["fwhm"]
-        for k, missing_value in zip(keys, (-1, False, np.nan, np.nan, np.nan, 0)):
-            pcg[k].append(f[k][()] if k in f else missing_value)
-    types = dict(niter=int, converged=bool, residual=float, tol=float, seconds=float,
-                 batch=int)
+        for k, (missing, _) in _RECORD.items():
+            pcg[k].append(f[k][()] if k in f else missing)
     return dict(maps=np.array(maps), seenpix=seen, nus=nus, fwhm=fwhm,
                 seed_planck=np.array(seeds),
-                **{k: np.array(pcg[k], types[k]) for k in keys})
+                **{k: np.array(pcg[k], dtype) for k, (_, dtype) in _RECORD.items()})
 
 
 def pcg_summary(data: dict) -> dict:
