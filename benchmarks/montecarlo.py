@@ -22,7 +22,8 @@ probes differ by more than 25 % are flagged, since they were measured on machine
 different speed). ``--json FILE`` keeps
 the rows measured so far: a killed benchmark resumes where it stopped, in another session
 too when the file is kept (``validation/results/montecarlo_full.json`` holds the
-full-scale rows).
+full-scale rows). One file holds the rows of one configuration (nside, ndet, npointings,
+precision): resuming it with another is refused, since its rows would be taken for that one's.
 """
 from __future__ import annotations
 
@@ -105,6 +106,11 @@ def main():
         print(json.dumps(row(args.nside, args.ndet, args.npointings, nrec, k, tol,
                              args.precision, args.row[3], args.row[4])))
         return
+    shape = {name: getattr(args, name) for name in _SHAPE}
+    kept = None
+    if args.json and Path(args.json).is_file():
+        kept = json.loads(Path(args.json).read_text())
+        _check_shape(args.json, kept.get("config", {}), shape)
     from qubic_cl.device import get_device
     print(f"device: {get_device().name}")
     print(f"noise-only realisations: 2 bands x {args.ndet} detectors x {args.npointings} "
@@ -115,8 +121,8 @@ def main():
             f"{'probe':>6} {'H M/s':>6}")
     print(head + "\n" + "-" * len(head), flush=True)
     done = {}
-    if args.json and Path(args.json).is_file():
-        for r in json.loads(Path(args.json).read_text())["rows"]:
+    if kept:
+        for r in kept["rows"]:
             done[(r["nrec"], r["preconditioner"], r.get("solver", "independent"
                                                            if r["k"] > 1 else "single"),
                   r["tol"], r["k"])] = r
@@ -134,7 +140,7 @@ def main():
             done[key] = r
             if args.json:
                 from qubic_cl.io import save_text
-                save_text(args.json, json.dumps({"config": vars(args),
+                save_text(args.json, json.dumps({"config": shape,
                                                  "rows": list(done.values())}, indent=1))
             base = r["total"] if base is None else base
             print(f"{nrec:>4} {precond:>8} {solver:>11} {tol:>7.0e} {k:>3} {r['total']:>8.2f} "
@@ -151,6 +157,21 @@ def main():
               f"faster than the median probe: their s/real and speed-ups are not "
               f"comparable with the other rows' (nrec, k, tol: "
               + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in odd) + ")")
+
+
+# the configuration every row of one --json file shares (a row's own key is nrec,
+# preconditioner, solver, tol, k)
+_SHAPE = ("nside", "ndet", "npointings", "precision")
+
+
+def _check_shape(path, kept: dict, asked: dict) -> None:
+    """Refuse to resume the rows file ``path``, written for the configuration ``kept``,
+    with another one (``asked``): its rows would be taken as this configuration's."""
+    for name, value in asked.items():
+        if name in kept and kept[name] != value:
+            raise SystemExit(f"--json {path}: its rows were measured with --{name} "
+                             f"{kept[name]}, this run asks --{name} {value}; give another "
+                             f"file, or --{name} {kept[name]} to resume it")
 
 
 def _probe(r, name="probe_mps") -> str:
