@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -190,7 +191,14 @@ class Device:
         prg = self._programs.get(opts)
         if prg is None:
             cl = _cl()
-            prg = cl.Program(self.context, kernel_source()).build(options=list(opts))
+            with warnings.catch_warnings():
+                # PoCL on an AVX2 CPU notes that the 16-wide vectors of the kernels change
+                # the ABI of its builtins (hundreds of lines, harmless): pyopencl's
+                # one-line "Non-empty compiler output" warning is not shown unless the
+                # user asks for the output with PYOPENCL_COMPILER_OUTPUT=1
+                if not os.environ.get("PYOPENCL_COMPILER_OUTPUT"):
+                    warnings.simplefilter("ignore", cl.CompilerWarning)
+                prg = cl.Program(self.context, kernel_source()).build(options=list(opts))
             self._programs[opts] = prg
         return prg
 
