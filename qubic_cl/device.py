@@ -194,8 +194,8 @@ class Device:
             with warnings.catch_warnings():
                 # PoCL on an AVX2 CPU notes that the 16-wide vectors of the kernels change
                 # the ABI of its builtins (hundreds of lines, harmless): pyopencl's
-                # one-line "Non-empty compiler output" warning is not shown unless the
-                # user asks for the output with PYOPENCL_COMPILER_OUTPUT=1
+                # "Non-empty compiler output" warning (two lines on stderr) is shown only
+                # when the user asks for that output with PYOPENCL_COMPILER_OUTPUT
                 if not os.environ.get("PYOPENCL_COMPILER_OUTPUT"):
                     warnings.simplefilter("ignore", cl.CompilerWarning)
                 prg = cl.Program(self.context, kernel_source()).build(options=list(opts))
