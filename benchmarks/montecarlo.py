@@ -19,7 +19,9 @@ speed-up over the baseline row, peak RSS of the row's process, and the machine's
 when the row ran (``_util.machine_probe``, and the rate of H measured by
 ``qubic_cl.simulation.throughput.measure_rate``, recorded with the CPU model: rows whose
 probes differ by more than 25 % are flagged, since they were measured on machines of
-different speed). ``--json FILE`` keeps
+different speed). Both probes run again after the row's solve (``probe_after_mps``,
+``h_probe_after_mps`` in the file; the table shows the ones before): a row whose machine
+changed speed by more than 25 % during it is flagged too. ``--json FILE`` keeps
 the rows measured so far: a killed benchmark resumes where it stopped, in another session
 too when the file is kept (``validation/results/montecarlo_full.json`` holds the
 full-scale rows). One file holds the rows of one configuration (nside, ndet, npointings,
@@ -65,6 +67,8 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
                                  log=lambda *a: None)
     t_rec = time.perf_counter() - t
     pcg = recs[0].timings["pcg"]
+    # the probes again: a machine whose speed changed during the row is flagged
+    probe_after, h_after = machine_probe(), measure_rate(cfg)["H"] / 1e6
     return {"nrec": nrec, "k": k, "tol": tol, "preconditioner": preconditioner,
             "solver": solver if k > 1 else "single",
             "sim": t_sim / k,
@@ -72,7 +76,9 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
             "iterations": max(r.niter for r in recs),
             "converged": all(r.converged for r in recs),
             "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-            "probe_mps": probe, "h_probe_mps": h_probe, "machine": machine()}
+            "probe_mps": probe, "h_probe_mps": h_probe,
+            "probe_after_mps": probe_after, "h_probe_after_mps": h_after,
+            "machine": machine()}
 
 
 def _run_row(args, nrec, k, tol, preconditioner, solver):
@@ -157,6 +163,12 @@ def main():
               f"faster than the median probe: their s/real and speed-ups are not "
               f"comparable with the other rows' (nrec, k, tol: "
               + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in odd) + ")")
+    drift = _drifting(list(done.values()))
+    if drift:
+        print(f"WARNING: {len(drift)} row(s) whose probes at the end differ by more than "
+              f"25 % from those at the start: the machine's speed changed during the row "
+              f"(nrec, k, tol: "
+              + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in drift) + ")")
 
 
 # the configuration every row of one --json file shares (a row's own key is nrec,
@@ -193,6 +205,16 @@ def _mismatched_probes(rows, tolerance: float = 0.25,
         odd += [r for r in rows if r.get(name) and abs(r[name] / med - 1) > tolerance
                 and r not in odd]
     return odd
+
+
+def _drifting(rows, tolerance: float = 0.25) -> list:
+    """The rows whose probes measured after the solve differ from those before it by
+    more than ``tolerance`` (relative); rows of earlier versions (no probe after) are not
+    judged."""
+    pairs = (("probe_mps", "probe_after_mps"), ("h_probe_mps", "h_probe_after_mps"))
+    return [r for r in rows
+            if any(r.get(a) and r.get(b) and abs(r[b] / r[a] - 1) > tolerance
+                   for a, b in pairs)]
 
 
 if __name__ == "__main__":
