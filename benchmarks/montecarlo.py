@@ -157,18 +157,19 @@ def main():
           f"over this row's; probe: M/s of a fixed scipy CSR product when the row was "
           f"measured, H M/s: peak evaluations/s of H then, '-' in rows of earlier "
           f"versions; {time.perf_counter() - t0:.0f} s in all)")
-    odd = _mismatched_probes(list(done.values()))
-    if odd:
-        print(f"WARNING: {len(odd)} row(s) measured on a machine more than 25 % slower or "
-              f"faster than the median probe: their s/real and speed-ups are not "
-              f"comparable with the other rows' (nrec, k, tol: "
-              + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in odd) + ")")
-    drift = _drifting(list(done.values()))
-    if drift:
-        print(f"WARNING: {len(drift)} row(s) whose probes at the end differ by more than "
-              f"25 % from those at the start: the machine's speed changed during the row "
-              f"(nrec, k, tol: "
-              + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in drift) + ")")
+    _warn(_mismatched_probes(list(done.values())),
+          "measured on a machine more than 25 % slower or faster than the median probe: "
+          "their s/real and speed-ups are not comparable with the other rows'")
+    _warn(_drifting(list(done.values())),
+          "whose probes at the end differ by more than 25 % from those at the start: the "
+          "machine's speed changed during the row")
+
+
+def _warn(rows, why: str) -> None:
+    """One warning line naming the flagged ``rows`` (by nrec, k, tol), if any."""
+    if rows:
+        print(f"WARNING: {len(rows)} row(s) {why} (nrec, k, tol: "
+              + "; ".join(f"{r['nrec']}, {r['k']}, {r['tol']:.0e}" for r in rows) + ")")
 
 
 # the configuration every row of one --json file shares (a row's own key is nrec,
