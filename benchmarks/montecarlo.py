@@ -21,7 +21,9 @@ when the row ran (``_util.machine_probe``, and the rate of H measured by
 probes differ by more than 25 % are flagged, since they were measured on machines of
 different speed). Both probes run again after the row's solve (``probe_after_mps``,
 ``h_probe_after_mps`` in the file; the table shows the ones before): a row whose machine
-changed speed by more than 25 % during it is flagged too. ``--json FILE`` keeps
+changed speed by more than 25 % during it is flagged too. Rows record the PCG's
+cumulative seconds every 10 iterations (``pcg_seconds_every_10``), so that a late
+iteration's cost can be told from an early one's. ``--json FILE`` keeps
 the rows measured so far: a killed benchmark resumes where it stopped, in another session
 too when the file is kept (``validation/results/montecarlo_full.json`` holds the
 full-scale rows). One file holds the rows of one configuration (nside, ndet, npointings,
@@ -67,6 +69,10 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
                                  log=lambda *a: None)
     t_rec = time.perf_counter() - t
     pcg = recs[0].timings["pcg"]
+    # the PCG's cumulative seconds every 10 iterations (of the system that ran longest):
+    # tells whether late iterations cost more than early ones
+    longest = max(recs, key=lambda r: len(r.history)).history
+    pcg_times = [round(h["time"], 2) for h in longest if h["iteration"] % 10 == 0]
     # the probes again: a machine whose speed changed during the row is flagged
     probe_after, h_after = machine_probe(), measure_rate(cfg)["H"] / 1e6
     return {"nrec": nrec, "k": k, "tol": tol, "preconditioner": preconditioner,
@@ -78,7 +84,7 @@ def row(nside, ndet, npointings, nrec, k, tol, precision, preconditioner="couple
             "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
             "probe_mps": probe, "h_probe_mps": h_probe,
             "probe_after_mps": probe_after, "h_probe_after_mps": h_after,
-            "machine": machine()}
+            "pcg_seconds_every_10": pcg_times, "machine": machine()}
 
 
 def _run_row(args, nrec, k, tol, preconditioner, solver):
