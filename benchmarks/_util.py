@@ -13,19 +13,32 @@ def peak_rss() -> int:
 
 
 def machine() -> str:
-    """The CPU model and the number of CPUs this process may use, e.g. "Intel(R) Xeon(R)
-    Processor @ 2.00GHz, 2 CPUs": recorded with benchmark rows, whose timings are
-    comparable only on the same machine kind (and with agreeing ``machine_probe``)."""
+    """The CPU model, family and model numbers, widest vector extension, and the number
+    of CPUs this process may use, e.g. "AMD EPYC (family 26, model 2, AVX-512), 2 CPUs":
+    recorded with benchmark rows, whose timings are comparable only on the same machine
+    kind (and with agreeing ``machine_probe``). The model name alone does not tell
+    machines apart: "AMD EPYC" was a Zen 3 with AVX2 and a Zen 5 with AVX-512 here, and
+    the kernels ran at 375 and 527 M peak evaluations/s on them."""
     import os
     import platform
-    model = platform.processor() or platform.machine()
+    model, fields = platform.processor() or platform.machine(), {}
     try:
         with open("/proc/cpuinfo") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f
-                          if ln.startswith("model name")), model)
+            for ln in f:
+                if not ln.strip():
+                    break  # the first CPU's block is enough
+                key, _, value = ln.partition(":")
+                fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return f"{model}, {len(os.sched_getaffinity(0))} CPUs"
+    model = fields.get("model name", model)
+    flags = fields.get("flags", "").split()
+    vector = ("AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags
+              else "no AVX2" if flags else "")
+    kind = ", ".join(x for x in (f"family {fields['cpu family']}" if "cpu family" in fields
+                                 else "", f"model {fields['model']}" if "model" in fields
+                                 else "", vector) if x)
+    return f"{model}{f' ({kind})' if kind else ''}, {len(os.sched_getaffinity(0))} CPUs"
 
 
 def machine_probe(seconds: float = 2.0) -> float:
