@@ -18,7 +18,8 @@ def machine() -> str:
     recorded with benchmark rows, whose timings are comparable only on the same machine
     kind (and with agreeing ``machine_probe``). The model name alone does not tell
     machines apart: "AMD EPYC" was a Zen 3 with AVX2 and a Zen 5 with AVX-512 here, and
-    the kernels ran at 375 and 527 M peak evaluations/s on them."""
+    the H probe of the Monte-Carlo rows (float32, 1 000 samples) ran at 194–378 and
+    394–641 M peak evaluations/s on them."""
     import os
     import platform
     model, fields = platform.processor() or platform.machine(), {}
