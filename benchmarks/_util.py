@@ -19,7 +19,7 @@ def machine() -> str:
     kind (and with agreeing ``machine_probe``). The model name alone does not tell
     machines apart: "AMD EPYC" was a Zen 3 with AVX2 and a Zen 5 with AVX-512 here, and
     the H probe of the Monte-Carlo rows (float32, 1 000 samples) ran at 194–378 and
-    394–641 M peak evaluations/s on them."""
+    394–850 M peak evaluations/s on them."""
     import os
     import platform
     model, fields = platform.processor() or platform.machine(), {}
