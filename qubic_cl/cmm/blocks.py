@@ -56,21 +56,29 @@ def subfrequency_blocks(acq: Acquisition, sigma, pixels) -> np.ndarray:
 def component_blocks(sub_blocks, mixing, chunk: int = 8192) -> np.ndarray:
     """(n, coupled_entries(ncomp)) float64 [µK⁻²]: the exact component blocks B(p) of the
     module docstring from the sub-frequency blocks ``sub_blocks`` (n, coupled_entries(nsub))
-    and the mixing matrix ``mixing`` (nsub, ncomp); entries in the order of
+    and the mixing matrix ``mixing``: one (nsub, ncomp) W for every pixel, or (n, nsub,
+    ncomp), the W of each pixel (a β_d map); entries in the order of
     ``np.triu_indices(3 ncomp)`` over (c, i) → 3c + i (``coupled_to_full`` unpacks them,
     ``CoupledBlockPreconditioner`` inverts them). Processed ``chunk`` pixels at a time."""
     W = np.asarray(mixing, np.float64)
-    if W.ndim != 2 or W.shape[1] < 1 or not np.all(np.isfinite(W)):
-        raise ValueError(f"mixing: expected a finite (nsub, ncomp) array, got shape {W.shape}")
-    nsub, ncomp = W.shape
+    if W.ndim not in (2, 3) or W.shape[-1] < 1 or not np.all(np.isfinite(W)):
+        raise ValueError(f"mixing: expected a finite (nsub, ncomp) or (n, nsub, ncomp) array, "
+                         f"got shape {W.shape}")
+    nsub, ncomp = W.shape[-2:]
     C = np.asarray(sub_blocks, np.float64)
     if C.ndim != 2 or C.shape[1] != coupled_entries(nsub):
         raise ValueError(f"sub_blocks: expected shape (n, {coupled_entries(nsub)}) for "
                          f"nsub = {nsub} (the rows of mixing), got {C.shape}")
+    if W.ndim == 3 and W.shape[0] != C.shape[0]:
+        raise ValueError(f"mixing: one W per pixel expected ({C.shape[0]}), got {W.shape[0]}")
     r, c = np.triu_indices(3 * ncomp)
     out = np.empty((C.shape[0], r.size))
     for p0 in range(0, C.shape[0], chunk):
         full = coupled_to_full(C[p0:p0 + chunk], nsub).reshape(-1, nsub, 3, nsub, 3)
-        B = np.einsum("ja,njikl,kb->naibl", W, full, W, optimize=True)
+        if W.ndim == 2:
+            B = np.einsum("ja,njikl,kb->naibl", W, full, W, optimize=True)
+        else:
+            Wp = W[p0:p0 + chunk]
+            B = np.einsum("nja,njikl,nkb->naibl", Wp, full, Wp, optimize=True)
         out[p0:p0 + chunk] = B.reshape(-1, 3 * ncomp, 3 * ncomp)[:, r, c]
     return out

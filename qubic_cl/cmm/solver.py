@@ -30,68 +30,26 @@ pixels its peaks reach and nothing constrains the sky outside them (no Planck da
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
+import healpy as hp
 import numpy as np
 
-from ..mapmaking.pcg import PCGResult, pcg
+from ..mapmaking.blocks import coupled_block_diagonal
+from ..mapmaking.pcg import pcg
 from ..mapmaking.preconditioner import CoupledBlockPreconditioner
 from ..mapmaking.problem import FocalPlaneTerm, PixelSet, SpectralImagingProblem
 from ..operators.acquisition import Acquisition
 from ..operators.invn import InvN
 from ..sky.seds import NU0_DUST, T_D
-from .blocks import component_blocks, subfrequency_acquisition, subfrequency_blocks
+from .blocks import component_blocks, subfrequency_acquisition
+from .fits import fit_beta_map, fit_blind
 from .mixing import BETA_RANGE, check_beta, check_components, mixing_matrix
+from .results import BetaFit, ComponentSolution, FitStep
+from .spatial import PixelMixing, beta_regions, check_nside_beta, mixing_regions
 
-__all__ = ["BetaFit", "ComponentMapMaker", "ComponentSolution", "FitStep"]
+__all__ = ["ComponentMapMaker"]
 
 GOLDEN = 0.5 * (1 + 5 ** 0.5)
-
-
-@dataclass
-class ComponentSolution:
-    """One fixed-β solve: ``maps`` (ncomp, 3, npix) [µK_CMB] (zero outside the unknowns),
-    ``pcg`` its :class:`~qubic_cl.mapmaking.pcg.PCGResult` (x packed (ncomp, 3, n)),
-    ``chi2`` (d − H s)ᵀ N⁻¹ (d − H s) summed over the focal planes (dimensionless),
-    ``chi2_per_sample`` it divided by the number of samples (Σ ndet × nsamp),
-    ``mixing`` the W of each focal plane, ``beta_d`` (None for a W given directly)."""
-
-    maps: np.ndarray
-    pcg: PCGResult
-    chi2: float
-    chi2_per_sample: float
-    mixing: list
-    beta_d: float | None = None
-
-
-@dataclass
-class FitStep:
-    """One outer step of :meth:`ComponentMapMaker.fit_beta`: the trial ``beta_d``, the χ²
-    per sample of its solve, the PCG iterations it took and whether the PCG converged,
-    the seconds of the step."""
-
-    beta_d: float
-    chi2_per_sample: float
-    niter: int
-    converged: bool
-    seconds: float
-
-
-@dataclass
-class BetaFit:
-    """β_d of :meth:`ComponentMapMaker.fit_beta`: the best β tried, its solution, whether
-    the stopping rule was met (|next Δβ| < beta_tol), the outer steps in order."""
-
-    beta_d: float
-    solution: ComponentSolution
-    converged: bool
-    history: list = field(default_factory=list)
-    seconds: float = 0.0
-
-    @property
-    def pcg_iterations(self) -> list:
-        """PCG iterations of each outer step."""
-        return [s.niter for s in self.history]
 
 
 class ComponentMapMaker:
@@ -156,20 +114,22 @@ class ComponentMapMaker:
             self.sigmas.append(s)
             self.terms.append(FocalPlaneTerm(a, n, d, slice(0, self.ncomp)))
         self.nsamples = sum(a.ndet * a.nsamp for a in acqs)
+        #: per focal plane, the FMM acquisition with one map per sub-frequency (H_sub)
+        self.sub_acqs = [subfrequency_acquisition(a) for a in acqs]
         if pixels is None:
             pixels = self._reached()
         self.pixels = pixels if isinstance(pixels, PixelSet) else PixelSet(acqs[0].nside,
                                                                            pixels)
         self.problem = SpectralImagingProblem(self.terms, self.pixels, self.ncomp)
         #: per focal plane, the W-independent sub-frequency blocks (n, nent_sub) [µK⁻²]
-        self.sub_blocks = [subfrequency_blocks(a, s, self.pixels.pixels)
-                           for a, s in zip(acqs, self.sigmas)]
+        self.sub_blocks = [coupled_block_diagonal(h, s, self.pixels.pixels)
+                           for h, s in zip(self.sub_acqs, self.sigmas)]
+        self._pixel_terms = None                  # built by the first β-map solve
 
     def _reached(self) -> np.ndarray:
         """Pixels some peak of some focal plane reaches (Hᵀ of ones, any sub-frequency)."""
         seen = np.zeros(12 * self.acqs[0].nside ** 2, bool)
-        for a in self.acqs:
-            h = subfrequency_acquisition(a)
+        for h in self.sub_acqs:
             seen |= np.abs(h.T(np.ones(h.shapeout)).reshape(h.nmap, 3, -1)[:, 0]).sum(0) > 0
         return np.flatnonzero(seen)
 
@@ -206,15 +166,34 @@ class ComponentMapMaker:
                                           rcond=self.rcond)
 
     # --- the fixed-β solve ---------------------------------------------------------------
-    def chi2(self, x) -> float:
-        """Σ_bands (d − H s)ᵀ N⁻¹ (d − H s) for the packed unknowns x (ncomp, 3, n) at the
-        acquisitions' current W (float64 residual and sum)."""
+    def _residuals(self, x, terms=None):
+        """(term, r, N⁻¹ r) of each focal plane for the packed unknowns x (ncomp, 3, n):
+        r = d − H s [W] at the current mixing (float64)."""
         maps = self.pixels.unpack(x)
-        total = 0.0
-        for t in self.terms:
-            r = t.tod - np.asarray(t.acq(maps.reshape(t.acq.shapein)), np.float64)
-            total += float(np.asarray(t.reduce(np.array([np.vdot(r, t.invn(r))])))[0])
-        return total
+        for t in self.terms if terms is None else terms:
+            m = t.conv(maps) if t.conv is not None else maps.reshape(t.acq.shapein)
+            r = t.tod - np.asarray(t.acq(m), np.float64)
+            yield t, r, t.invn(r)
+
+    def chi2(self, x, terms=None) -> float:
+        """Σ_bands (d − H s)ᵀ N⁻¹ (d − H s) for the packed unknowns x (ncomp, 3, n) at the
+        acquisitions' current W (float64 residual and sum); ``terms`` the β-map system's
+        (:meth:`solve_map`) instead of the constant-W one."""
+        return sum(float(np.asarray(t.reduce(np.array([np.vdot(r, nr)])))[0])
+                   for t, r, nr in self._residuals(x, terms))
+
+    def residual_maps(self, solution: ComponentSolution) -> list:
+        """Per focal plane, y = H_subᵀ N⁻¹ (d − H s) (nsub, 3, npix) [µK⁻¹] at ``solution``
+        (a :meth:`solve` or :meth:`solve_map` result, whose mixing the acquisitions hold):
+        the derivative of χ² in an entry of W is ∂χ²/∂W[j, c](p) = −2 Σ_i s_c,i(p)
+        y_j,i(p), since H s = H_sub(E s). At a solution of the normal equations it is also
+        the derivative of the profile χ²(W) (``cmm.fits``): s's own change contributes
+        nothing to first order."""
+        beta_map = solution.beta_d is not None and np.ndim(solution.beta_d) == 1
+        terms = self._pixel_terms[1] if beta_map else self.terms
+        return [np.asarray(t.reduce(h.T(nr)), np.float64)
+                for h, (t, _, nr) in zip([t.acq for t in terms] if beta_map else self.sub_acqs,
+                                         self._residuals(solution.pcg.x, terms))]
 
     def solve(self, beta_d=None, mixing=None, x0=None) -> ComponentSolution:
         """s at fixed β_d (in :data:`BETA_RANGE`) or fixed ``mixing`` (one (nsub, ncomp) W per
@@ -230,6 +209,68 @@ class ComponentMapMaker:
         chi2 = self.chi2(res.x)
         return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
                                  Ws, None if beta_d is None else float(beta_d))
+
+    # --- a β_d map: the per-pixel mixing E on the host, H_β = H_sub E ---------------------
+    def beta_region(self, nside_beta: int) -> np.ndarray:
+        """(npix,) the region (RING pixel at ``nside_beta``) of every map pixel."""
+        return beta_regions(self.acqs[0].nside, nside_beta)
+
+    def _map_system(self, nside_beta: int):
+        """(nside_beta, terms, problem) of the β-map system, built once per nside_beta:
+        one FocalPlaneTerm per focal plane with H_sub and the PixelMixing E as its map
+        operator (A = Σ Eᵀ H_subᵀ N⁻¹ H_sub E)."""
+        if self._pixel_terms is None or self._pixel_terms[0] != nside_beta:
+            region = self.beta_region(nside_beta)
+            nreg = 12 * nside_beta ** 2
+            terms = [FocalPlaneTerm(h, t.invn, t.tod, slice(0, self.ncomp),
+                                    conv=PixelMixing(region, np.ones((nreg, h.nmap,
+                                                                      self.ncomp))),
+                                    comm=t.comm)
+                     for h, t in zip(self.sub_acqs, self.terms)]
+            self._pixel_terms = (nside_beta, terms,
+                                 SpectralImagingProblem(terms, self.pixels, self.ncomp))
+        return self._pixel_terms
+
+    def solve_map(self, beta_map, x0=None) -> ComponentSolution:
+        """s at a fixed β_d map: ``beta_map`` (12 nside_beta²,) RING, every value in
+        :data:`BETA_RANGE` (regions without unknowns too: their value is unused);
+        ``x0`` packed (ncomp, 3, n) initial guess. The preconditioner blocks are the exact
+        ones of the pixel's own W (``component_blocks`` with one W per pixel)."""
+        if "dust" not in self.components:
+            raise ValueError("beta_map: a β_d map needs the 'dust' component")
+        beta = np.asarray(beta_map, np.float64)
+        nside_beta = hp.npix2nside(beta.size) if beta.ndim == 1 and hp.isnpixok(beta.size) \
+            else None
+        if nside_beta is None:
+            raise ValueError(f"beta_map: expected a HEALPix map (12 nside_beta² values), got "
+                             f"shape {beta.shape}")
+        check_nside_beta(nside_beta, self.acqs[0].nside)
+        for b in beta:
+            check_beta(b, "beta_map")
+        _, terms, problem = self._map_system(nside_beta)
+        Ws = [mixing_regions(a.nu, beta, self.T_d, self.components, self.nu0)
+              for a in self.acqs]
+        blocks = []
+        for t, C, W in zip(terms, self.sub_blocks, Ws):
+            t.conv.set_mixing(W)
+            blocks.append(t.reduce(component_blocks(C, t.conv.pixel_mixing(self.pixels.pixels))))
+        M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
+        res = pcg(problem.A, problem.b(), M.apply, x0=x0, tol=self.tol, maxiter=self.maxiter)
+        chi2 = self.chi2(res.x, terms)
+        return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
+                                 Ws, beta.copy())
+
+    def fit_beta_map(self, beta0, nside_beta: int, beta_tol: float = 1e-3, step: float = 0.1,
+                     max_outer: int = 100, bounds=BETA_RANGE) -> BetaFit:
+        """β_d per pixel of a HEALPix map at ``nside_beta``, minimising the profile χ²
+        (:func:`qubic_cl.cmm.fits.fit_beta_map`)."""
+        return fit_beta_map(self, beta0, nside_beta, beta_tol, step, max_outer, bounds)
+
+    def fit_blind(self, beta0, tol: float = 1e-3, step: float = 0.1, max_outer: int = 100,
+                  anchors=None) -> BetaFit:
+        """The dust column of W fitted per sub-frequency with no SED model
+        (:func:`qubic_cl.cmm.fits.fit_blind`)."""
+        return fit_blind(self, beta0, tol, step, max_outer, anchors)
 
     # --- the β fit -----------------------------------------------------------------------
     def fit_beta(self, beta0, beta_tol: float = 1e-3, step: float = 0.1,
