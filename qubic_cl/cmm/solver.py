@@ -45,7 +45,7 @@ from .blocks import component_blocks, subfrequency_acquisition
 from .fits import fit_beta_map, fit_blind
 from .mixing import BETA_RANGE, check_beta, check_components, mixing_matrix
 from .results import BetaFit, ComponentSolution, FitStep
-from .spatial import PixelMixing, beta_regions, check_nside_beta, mixing_regions
+from .spatial import MixedTerm, PixelMixing, beta_regions, check_nside_beta, mixing_regions
 
 __all__ = ["ComponentMapMaker"]
 
@@ -171,7 +171,7 @@ class ComponentMapMaker:
         r = d − H s [W] at the current mixing (float64)."""
         maps = self.pixels.unpack(x)
         for t in self.terms if terms is None else terms:
-            m = t.conv(maps) if t.conv is not None else maps.reshape(t.acq.shapein)
+            m = t.E(maps) if isinstance(t, MixedTerm) else maps.reshape(t.acq.shapein)
             r = t.tod - np.asarray(t.acq(m), np.float64)
             yield t, r, t.invn(r)
 
@@ -217,15 +217,14 @@ class ComponentMapMaker:
 
     def _map_system(self, nside_beta: int):
         """(nside_beta, terms, problem) of the β-map system, built once per nside_beta:
-        one FocalPlaneTerm per focal plane with H_sub and the PixelMixing E as its map
-        operator (A = Σ Eᵀ H_subᵀ N⁻¹ H_sub E)."""
+        one :class:`~qubic_cl.cmm.spatial.MixedTerm` per focal plane, H_sub with the
+        PixelMixing E on the unknowns (A = Σ Eᵀ H_subᵀ N⁻¹ H_sub E)."""
         if self._pixel_terms is None or self._pixel_terms[0] != nside_beta:
             region = self.beta_region(nside_beta)
             nreg = 12 * nside_beta ** 2
-            terms = [FocalPlaneTerm(h, t.invn, t.tod, slice(0, self.ncomp),
-                                    conv=PixelMixing(region, np.ones((nreg, h.nmap,
-                                                                      self.ncomp))),
-                                    comm=t.comm)
+            terms = [MixedTerm(FocalPlaneTerm(h, t.invn, t.tod, slice(0, h.nmap), comm=t.comm),
+                               PixelMixing(region, np.ones((nreg, h.nmap, self.ncomp))),
+                               self.pixels.pixels)
                      for h, t in zip(self.sub_acqs, self.terms)]
             self._pixel_terms = (nside_beta, terms,
                                  SpectralImagingProblem(terms, self.pixels, self.ncomp))
@@ -252,8 +251,8 @@ class ComponentMapMaker:
               for a in self.acqs]
         blocks = []
         for t, C, W in zip(terms, self.sub_blocks, Ws):
-            t.conv.set_mixing(W)
-            blocks.append(t.reduce(component_blocks(C, t.conv.pixel_mixing(self.pixels.pixels))))
+            t.E.set_mixing(W)
+            blocks.append(t.reduce(component_blocks(C, t.E.pixel_mixing(self.pixels.pixels))))
         M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
         res = pcg(problem.A, problem.b(), M.apply, x0=x0, tol=self.tol, maxiter=self.maxiter)
         chi2 = self.chi2(res.x, terms)

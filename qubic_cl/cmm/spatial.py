@@ -104,3 +104,51 @@ class PixelMixing(Operator):
             w = self.mixing[:, :, c].T[:, self.region]
             out[c] = np.einsum("jp,jip->ip", w, y)
         return out
+
+
+class MixedTerm:
+    """One focal plane of the β-map system, H_β = H_sub E, on the unknowns' pixels: the
+    per-pixel W of the unknowns applied to the packed maps (ncomp, 3, n) → (nsub, 3, n)
+    around the FMM term ``inner`` of H_sub (a ``FocalPlaneTerm`` with one map per
+    sub-frequency), so no full-sky map is made inside the PCG. Offers what
+    ``SpectralImagingProblem`` uses of a term without convolution (``hthn_packed``,
+    its batch, ``rhs``, ``rhs_batch``, ``reduce``, ``map_slice``, ``conv`` None).
+
+    inner : the H_sub term; mixing : the :class:`PixelMixing` E (its W is set by the
+    solver); pixels : sorted RING pixels of the unknowns.
+    """
+
+    conv = None
+
+    def __init__(self, inner, mixing: PixelMixing, pixels):
+        self.inner, self.E = inner, mixing
+        self.pixels = np.asarray(pixels, np.int64)
+        self.acq, self.invn, self.tod, self.comm = inner.acq, inner.invn, inner.tod, inner.comm
+        self.map_slice = slice(0, mixing.ncomp)
+
+    def reduce(self, y):
+        return self.inner.reduce(y)
+
+    def _Wp(self):
+        return self.E.pixel_mixing(self.pixels)                  # (n, nsub, ncomp)
+
+    def hthn_packed(self, x, pixels) -> np.ndarray:
+        """Eᵀ H_subᵀ N⁻¹ H_sub E x for x (ncomp, 3, n) on ``pixels`` (the unknowns')."""
+        Wp = self._Wp()
+        y = self.inner.hthn_packed(np.einsum("njc,cin->jin", Wp, x), pixels)
+        return np.einsum("njc,jin->cin", Wp, y)
+
+    def hthn_packed_batch(self, X, pixels) -> np.ndarray:
+        Wp = self._Wp()
+        Y = self.inner.hthn_packed_batch(np.einsum("njc,kcin->kjin", Wp, X), pixels)
+        return np.einsum("njc,kjin->kcin", Wp, Y)
+
+    def rhs(self, nmaps, x_out=None) -> np.ndarray:
+        """Eᵀ H_subᵀ N⁻¹ d (ncomp, 3, npix) (no sky fixed outside the unknowns)."""
+        if x_out is not None:
+            raise ValueError("x_out: a sky fixed outside the unknowns is not supported with a "
+                             "β_d map")
+        return self.E.T(self.inner.rhs(self.E.nsub))
+
+    def rhs_batch(self, nmaps, tods) -> np.ndarray:
+        return np.array([self.E.T(y) for y in self.inner.rhs_batch(self.E.nsub, tods)])

@@ -161,9 +161,10 @@ def test_beta_map_fit_recovers_the_well_covered_regions(case):
 def test_blind_fit_recovers_a_dust_column_no_mbb_describes(geometry):
     """The true dust column is the MBB at 1.54 times 1 + (+4 %, −3 %) at the two inner
     sub-frequencies, and the MBB itself at the two anchors (the lowest and highest
-    sub-frequency): the blind fit started from that MBB finds the inner elements to
-    < 1e-3 relative (measured ~1e-5, 7 trials), and the CMB to < 1e-3 of its RMS on the
-    well-covered pixels; the constant-β fit on the same data leaves the CMB at percents."""
+    sub-frequency): the blind fit started from that MBB finds the inner elements (measured
+    8e-8 relative, 7 trials, 13 s) and the CMB (measured ≤ 2.5e-6 of its RMS on the
+    well-covered pixels); the constant-β fit on the same data goes to β_d = 2.41 and
+    leaves 6 % (I), 71 % (Q) and 92 % (U) of the CMB RMS in its CMB map."""
     inst, acq, Hj, s_true, good = geometry
     W = mixing_matrix(SUB.nu, 1.54)
     W[1:3, 1] *= [1.04, 0.97]
@@ -173,10 +174,10 @@ def test_blind_fit_recovers_a_dust_column_no_mbb_describes(geometry):
     assert fit.converged and fit.beta_d is None
     got = fit.solution.mixing[0]
     assert np.array_equal(got[[0, 3]], W[[0, 3]])                    # the anchors
-    np.testing.assert_allclose(got[1:3, 1], W[1:3, 1], rtol=1e-3)
+    np.testing.assert_allclose(got[1:3, 1], W[1:3, 1], rtol=1e-5)
     assert np.all(got[:, 0] == 1)
     rel_blind = relative_residual(fit.solution.maps, s_true, good)[0]
-    assert np.all(rel_blind < 1e-3), rel_blind
+    assert np.all(rel_blind < 1e-4), rel_blind
     const = mm.fit_beta(1.54, beta_tol=1e-3)
     assert relative_residual(const.solution.maps, s_true, good)[0].max() > 10 * rel_blind.max()
 
