@@ -63,7 +63,7 @@ def main():
     rows = {"FMM (nmap 2)": lambda: fmm_problem.A(x),
             "constant W in the kernel (ncomp 2)": lambda: mm.problem.A(x),
             f"beta_d map, E on the host (nside_beta {a.nside_beta})": lambda: map_problem.A(x)}
-    best = {k: np.inf for k in rows}
+    best = dict.fromkeys(rows, np.inf)
     for _ in range(a.repeat):
         for k, f in rows.items():
             t = time.perf_counter()
