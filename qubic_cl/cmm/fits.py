@@ -159,6 +159,11 @@ def fit_beta_map(mm, beta0, nside_beta: int, beta_tol: float = 1e-3, step: float
             q = np.einsum("ip,jip->jp", s_d, y[:, :, pix])              # (nsub, n)
             dW = ln[None, :] * W[reg, :, d]                             # (n, nsub)
             grad += np.bincount(reg, (dW * q.T).sum(1), minlength=nreg)
+        if mm.external is not None:                 # ∂χ²_ext/∂β_r, the same form
+            x = sol.pcg.x
+            for k, r in enumerate(mm.external.residuals(x)):
+                da = np.log(mm.external.nu[k] / mm.nu0) * sol.external_mixing[k][:, d]
+                grad += np.bincount(reg, da * (x[d] * r).sum(0), minlength=nreg)
         trials.record(sol, time.perf_counter() - t0, beta=beta)
         return sol, -2.0 * grad[free] / mm.nsamples
 
@@ -207,7 +212,9 @@ def fit_blind(mm, beta0, tol: float = 1e-3, step: float = 0.1, max_outer: int = 
     """The dust column of W fitted per sub-frequency of every focal plane with no SED
     (module docstring), for the :class:`~qubic_cl.cmm.ComponentMapMaker` ``mm``.
 
-    beta0 : β_d of the starting MBB column, in :data:`~qubic_cl.cmm.BETA_RANGE`;
+    beta0 : β_d of the starting MBB column, in :data:`~qubic_cl.cmm.BETA_RANGE`; the
+        external channels' dust elements are fitted too (focal planes ``len(acqs)``…, one
+        sub-frequency each), so a channel at ν₀ can be an anchor;
     tol : stop when an iteration moves every element by less than ``tol`` times its
         start (a relative change), > 0; step : relative change of one parameter unit, > 0;
     max_outer : at most this many trials (each one PCG), >= 3;
@@ -215,19 +222,24 @@ def fit_blind(mm, beta0, tol: float = 1e-3, step: float = 0.1, max_outer: int = 
         starting MBB; default the lowest and the highest sub-frequency of all.
 
     Returns a :class:`~qubic_cl.cmm.BetaFit` with ``beta_d`` None; the fitted W of each
-    focal plane is ``solution.mixing`` (and ``history[k].mixing`` each trial's).
+    focal plane is ``solution.mixing``, the external rows ``solution.external_mixing``
+    (and ``history[k].mixing`` each trial's W of the focal planes then the channels).
     """
     _check_fit_args(tol, step, max_outer, "tol")
     beta0 = check_beta(beta0, "beta0")
     if "dust" not in mm.components or "cmb" not in mm.components:
         raise ValueError("components: the blind fit needs 'cmb' and 'dust'")
     d = mm.components.index("dust")
-    W0 = [mixing_matrix(a.nu, beta0, mm.T_d, mm.components, mm.nu0) for a in mm.acqs]
-    slots = [(k, j) for k, a in enumerate(mm.acqs) for j in range(a.nu.size)]
+    # the external channels are the focal planes len(acqs)... with one "sub-frequency"
+    nus_of = [a.nu for a in mm.acqs] + ([] if mm.external is None else
+                                         [np.array([nu]) for nu in mm.external.nu])
+    W0 = [mixing_matrix(nu, beta0, mm.T_d, mm.components, mm.nu0) for nu in nus_of]
+    nqubic = len(mm.acqs)
+    slots = [(k, j) for k, nu in enumerate(nus_of) for j in range(nu.size)]
     if len(slots) < 3:
         raise ValueError(f"the blind fit needs at least 3 sub-frequencies in all (got "
                          f"{len(slots)}): two are anchors")
-    nus = np.array([mm.acqs[k].nu[j] for k, j in slots])
+    nus = np.array([nus_of[k][j] for k, j in slots])
     if anchors is None:
         anchors = [slots[int(np.argmin(nus))], slots[int(np.argmax(nus))]]
     anchors = [tuple(int(v) for v in a) for a in anchors]
@@ -240,23 +252,54 @@ def fit_blind(mm, beta0, tol: float = 1e-3, step: float = 0.1, max_outer: int = 
     trials = _Trials(mm, max_outer)
     t_fit = time.perf_counter()
 
+    units = np.full(len(free), float(step))      # relative change of one parameter unit
+
     def mixing_of(theta):
         Ws = [W.copy() for W in W0]
-        for (k, j), w in zip(free, w0 * (1 + step * theta)):
+        for (k, j), w in zip(free, w0 * (1 + units * theta)):
             Ws[k][j, d] = w
         return Ws
 
     def fun(theta):
         t0 = time.perf_counter()
         Ws = mixing_of(theta)
-        sol = mm.solve(mixing=Ws, x0=trials.x0)
-        ys = mm.residual_maps(sol)
+        ext = None if mm.external is None else np.concatenate(Ws[nqubic:])
+        sol = mm.solve(mixing=Ws[:nqubic], x0=trials.x0, external_mixing=ext)
+        # y of a focal plane's sub-frequency; w_f (m_f − a_f·s) of an external channel
+        ys = mm.residual_maps(sol) + ([] if ext is None else
+                                      [r[None] for r in mm.external.residuals(sol.pcg.x)])
         s_d = sol.maps[d][:, pix]
-        grad = np.array([-2.0 * np.einsum("ip,ip->", s_d, ys[k][j][:, pix]) for k, j in free])
+        grad = np.array([-2.0 * np.einsum("ip,ip->", s_d,
+                                          ys[k][j][:, pix] if k < nqubic else ys[k][j])
+                         for k, j in free])
         trials.record(sol, time.perf_counter() - t0, mixing=[W.copy() for W in Ws])
-        return sol.chi2_per_sample, grad * w0 * step / mm.nsamples
+        return sol.chi2_per_sample, grad * w0 * units / mm.nsamples
 
-    lo = np.full(len(free), (BLIND_RANGE[0] - 1) / step)
-    hi = np.full(len(free), (BLIND_RANGE[1] - 1) / step)
-    converged = minimise_profile(fun, np.zeros(len(free)), lo, hi, tol / step, max_outer)
+    f0, g0 = fun(np.zeros(len(free)))
+    # as for the β_d map, each element's unit is scaled by 1/√(its curvature): an external
+    # channel's element is fixed by hundreds of pixels of deep data, a sub-frequency's by
+    # the few peaks of QUBIC that see it (capped at 10 steps)
+    curv = _blind_curvature(mm, trials.last, free, nqubic, d) * w0 ** 2
+    if np.any(curv > 0):
+        units[:] = step * np.sqrt(curv.max() / np.maximum(curv, curv.max() * 1e-2))
+    g0 = g0 / step * units
+    lo, hi = (BLIND_RANGE[0] - 1) / units, (BLIND_RANGE[1] - 1) / units
+    converged = minimise_profile(fun, np.zeros(len(free)), lo, hi, tol / units, max_outer,
+                                 first=(f0, g0))
     return BetaFit(None, trials.best, converged, trials.history, time.perf_counter() - t_fit)
+
+
+def _blind_curvature(mm, sol, free, nqubic, d) -> np.ndarray:
+    """Gauss-Newton curvature of χ² in each free blind element at fixed s [µK⁻² µK²]:
+    Σ_p s_dᵀ C_sub(p)[j, j] s_d for sub-frequency j of a focal plane (its 3×3 block of
+    the sub-frequency blocks), Σ_{p,i} w_f s_d,i² for an external channel."""
+    s_d = sol.maps[d][:, mm.pixels.pixels]                              # (3, n)
+    out = []
+    for k, j in free:
+        if k < nqubic:
+            nsub = mm.acqs[k].nu.size
+            full = coupled_to_full(mm.sub_blocks[k], nsub)[:, 3 * j:3 * j + 3, 3 * j:3 * j + 3]
+            out.append(float(np.einsum("ip,pik,kp->", s_d, full, s_d)))
+        else:
+            out.append(float((mm.external.w[k - nqubic] * s_d ** 2).sum()))
+    return np.array(out)

@@ -19,7 +19,9 @@ class ComponentSolution:
     ``chi2_per_sample`` it divided by the number of samples (Σ ndet × nsamp),
     ``mixing`` the W of each focal plane ((nsub, ncomp), or (nreg, nsub, ncomp) per β_d
     region for a β_d map), ``beta_d`` the β_d solved at (a float, a (nreg,) map, or None
-    for a W given directly)."""
+    for a W given directly), ``external_mixing`` the mixing rows of the external
+    channels ((nchannels, ncomp), or a list of (n, ncomp) per unknown pixel for a β_d map;
+    None without external data)."""
 
     maps: np.ndarray
     pcg: PCGResult
@@ -27,6 +29,7 @@ class ComponentSolution:
     chi2_per_sample: float
     mixing: list
     beta_d: float | np.ndarray | None = None
+    external_mixing: object = None
 
 
 @dataclass

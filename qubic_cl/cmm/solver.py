@@ -34,7 +34,7 @@ import time
 import healpy as hp
 import numpy as np
 
-from ..mapmaking.blocks import coupled_block_diagonal
+from ..mapmaking.blocks import coupled_block_diagonal, coupled_to_full
 from ..mapmaking.pcg import pcg
 from ..mapmaking.preconditioner import CoupledBlockPreconditioner
 from ..mapmaking.problem import FocalPlaneTerm, PixelSet, SpectralImagingProblem
@@ -42,6 +42,7 @@ from ..operators.acquisition import Acquisition
 from ..operators.invn import InvN
 from ..sky.seds import NU0_DUST, T_D
 from .blocks import component_blocks, subfrequency_acquisition
+from .external import ExternalTerm
 from .fits import fit_beta_map, fit_blind
 from .mixing import BETA_RANGE, check_beta, check_components, mixing_matrix
 from .results import BetaFit, ComponentSolution, FitStep
@@ -74,11 +75,15 @@ class ComponentMapMaker:
         at the true β on the noiseless test case of tests/cmm, nside 16) that hid the
         profile's minimum (the χ² rise for Δβ = 0.001 is 7e-18 per sample); at 1e-10 the
         floor is 1e-20.
+    external : None or a list of :class:`~qubic_cl.cmm.external.ExternalChannel`
+        (Planck-like maps of the sky at their frequencies, weighted outside the patch):
+        their term joins the system and the χ² (:mod:`qubic_cl.cmm.external`), and
+        ``nsamples`` counts their weighted values at the unknowns as data too.
     """
 
     def __init__(self, acqs, tods, sigmas, invns=None, components=("cmb", "dust"),
                  T_d: float = T_D, nu0: float = NU0_DUST, pixels=None, tol: float = 1e-10,
-                 maxiter: int = 1000, rcond: float = 1e-10):
+                 maxiter: int = 1000, rcond: float = 1e-10, external=None):
         one = isinstance(acqs, Acquisition)
         acqs = [acqs] if one else list(acqs)
         tods = [tods] if one else list(tods)
@@ -120,11 +125,26 @@ class ComponentMapMaker:
             pixels = self._reached()
         self.pixels = pixels if isinstance(pixels, PixelSet) else PixelSet(acqs[0].nside,
                                                                            pixels)
-        self.problem = SpectralImagingProblem(self.terms, self.pixels, self.ncomp)
+        self.external = ExternalTerm(external, self.pixels, self.ncomp) if external else None
+        if self.external is not None:
+            self.nsamples += self.external.ndata
+        self.problem = SpectralImagingProblem(self._with_external(self.terms), self.pixels,
+                                              self.ncomp)
         #: per focal plane, the W-independent sub-frequency blocks (n, nent_sub) [µK⁻²]
         self.sub_blocks = [coupled_block_diagonal(h, s, self.pixels.pixels)
                            for h, s in zip(self.sub_acqs, self.sigmas)]
         self._pixel_terms = None                  # built by the first β-map solve
+
+    def _with_external(self, terms) -> list:
+        return list(terms) + ([] if self.external is None else [self.external])
+
+    def external_mixing(self, beta_d) -> np.ndarray | None:
+        """(nchannels, ncomp) mixing rows of the external channels at a constant β_d (None
+        without external data)."""
+        if self.external is None:
+            return None
+        return mixing_matrix(self.external.nu, check_beta(beta_d), self.T_d, self.components,
+                             self.nu0)
 
     def _reached(self) -> np.ndarray:
         """Pixels some peak of some focal plane reaches (Hᵀ of ones, any sub-frequency)."""
@@ -156,14 +176,33 @@ class ComponentMapMaker:
             out.append(W)
         return out
 
-    def preconditioner(self, mixing) -> CoupledBlockPreconditioner:
-        """M = the inverses of the exact (3 ncomp)² blocks of Σ H_Wᵀ N⁻¹ H_W (white noise)
-        at the unknowns, for the W of each focal plane."""
-        Ws = self._check_mixing(mixing)
+    def _blocks(self, Ws) -> list:
         blocks = [t.reduce(component_blocks(c, W))
                   for t, c, W in zip(self.terms, self.sub_blocks, Ws)]
-        return CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp,
-                                          rcond=self.rcond)
+        if self.external is not None:
+            blocks.append(self.external.blocks())
+        return blocks
+
+    def preconditioner(self, mixing) -> CoupledBlockPreconditioner:
+        """M = the inverses of the exact (3 ncomp)² blocks of Σ H_Wᵀ N⁻¹ H_W (white noise)
+        at the unknowns, for the W of each focal plane (plus the external channels' blocks
+        at their current mixing rows)."""
+        return CoupledBlockPreconditioner(self._blocks(self._check_mixing(mixing)),
+                                          self.pixels.pixels, self.ncomp, rcond=self.rcond)
+
+    def _start(self, x0, blocks, M):
+        """The warm start x0 projected on the directions M keeps, M B x0 (B the blocks of
+        this mixing): the PCG moves x only inside them (x − x0 lies in the range of M),
+        and the blocks' kept directions change with W, so components of a previous trial's
+        x in directions this M drops would otherwise stay for good and leave a χ² floor
+        (seen as a false minimum of the profile: a zero gradient at χ² > 0)."""
+        if x0 is None:
+            return None
+        nc = self.ncomp
+        full = coupled_to_full(np.sum(blocks, axis=0), nc)               # (n, 3nc, 3nc)
+        v = np.asarray(x0, np.float64).reshape(3 * nc, -1).T             # (n, 3nc)
+        Bx = np.einsum("nab,nb->na", full, v).T.reshape(nc, 3, -1)
+        return M.apply(Bx)
 
     # --- the fixed-β solve ---------------------------------------------------------------
     def _residuals(self, x, terms=None):
@@ -176,11 +215,12 @@ class ComponentMapMaker:
             yield t, r, t.invn(r)
 
     def chi2(self, x, terms=None) -> float:
-        """Σ_bands (d − H s)ᵀ N⁻¹ (d − H s) for the packed unknowns x (ncomp, 3, n) at the
-        acquisitions' current W (float64 residual and sum); ``terms`` the β-map system's
-        (:meth:`solve_map`) instead of the constant-W one."""
-        return sum(float(np.asarray(t.reduce(np.array([np.vdot(r, nr)])))[0])
-                   for t, r, nr in self._residuals(x, terms))
+        """Σ_bands (d − H s)ᵀ N⁻¹ (d − H s) (+ χ²_ext) for the packed unknowns x
+        (ncomp, 3, n) at the acquisitions' current W (float64 residual and sum); ``terms``
+        the β-map system's (:meth:`solve_map`) instead of the constant-W one."""
+        total = sum(float(np.asarray(t.reduce(np.array([np.vdot(r, nr)])))[0])
+                    for t, r, nr in self._residuals(x, terms))
+        return total + (0.0 if self.external is None else self.external.chi2(x))
 
     def residual_maps(self, solution: ComponentSolution) -> list:
         """Per focal plane, y = H_subᵀ N⁻¹ (d − H s) (nsub, 3, npix) [µK⁻¹] at ``solution``
@@ -195,20 +235,32 @@ class ComponentMapMaker:
                 for h, (t, _, nr) in zip([t.acq for t in terms] if beta_map else self.sub_acqs,
                                          self._residuals(solution.pcg.x, terms))]
 
-    def solve(self, beta_d=None, mixing=None, x0=None) -> ComponentSolution:
+    def solve(self, beta_d=None, mixing=None, x0=None, external_mixing=None
+              ) -> ComponentSolution:
         """s at fixed β_d (in :data:`BETA_RANGE`) or fixed ``mixing`` (one (nsub, ncomp) W per
-        focal plane; exactly one of the two); ``x0`` packed (ncomp, 3, n) initial guess."""
+        focal plane; exactly one of the two; with external data, ``mixing`` needs
+        ``external_mixing`` too: (nchannels, ncomp) rows); ``x0`` packed (ncomp, 3, n)
+        initial guess."""
         if (beta_d is None) == (mixing is None):
             raise ValueError("beta_d, mixing: give exactly one")
         Ws = self.mixing(beta_d) if mixing is None else self._check_mixing(mixing)
+        if self.external is not None:
+            if mixing is not None and external_mixing is None:
+                raise ValueError("external_mixing: needed with mixing when the system has "
+                                 "external data")
+            rows = self.external_mixing(beta_d) if mixing is None else external_mixing
+            self.external.set_mixing(list(np.asarray(rows, np.float64)))
         for a, W in zip(self.acqs, Ws):
             a.set_mixing(W)
-        M = self.preconditioner(Ws)
+        blocks = self._blocks(Ws)
+        M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
         b = self.problem.b()
-        res = pcg(self.problem.A, b, M.apply, x0=x0, tol=self.tol, maxiter=self.maxiter)
+        res = pcg(self.problem.A, b, M.apply, x0=self._start(x0, blocks, M), tol=self.tol,
+                  maxiter=self.maxiter)
         chi2 = self.chi2(res.x)
+        ext = None if self.external is None else np.array(self.external.a)
         return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
-                                 Ws, None if beta_d is None else float(beta_d))
+                                 Ws, None if beta_d is None else float(beta_d), ext)
 
     # --- a β_d map: the per-pixel mixing E on the host, H_β = H_sub E ---------------------
     def beta_region(self, nside_beta: int) -> np.ndarray:
@@ -227,7 +279,8 @@ class ComponentMapMaker:
                                self.pixels.pixels)
                      for h, t in zip(self.sub_acqs, self.terms)]
             self._pixel_terms = (nside_beta, terms,
-                                 SpectralImagingProblem(terms, self.pixels, self.ncomp))
+                                 SpectralImagingProblem(self._with_external(terms),
+                                                        self.pixels, self.ncomp))
         return self._pixel_terms
 
     def solve_map(self, beta_map, x0=None) -> ComponentSolution:
@@ -253,11 +306,18 @@ class ComponentMapMaker:
         for t, C, W in zip(terms, self.sub_blocks, Ws):
             t.E.set_mixing(W)
             blocks.append(t.reduce(component_blocks(C, t.E.pixel_mixing(self.pixels.pixels))))
+        if self.external is not None:
+            rows = mixing_regions(self.external.nu, beta, self.T_d, self.components,
+                                  self.nu0)[terms[0].E.region[self.pixels.pixels]]
+            self.external.set_mixing([rows[:, k] for k in range(rows.shape[1])])
+            blocks.append(self.external.blocks())
         M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
-        res = pcg(problem.A, problem.b(), M.apply, x0=x0, tol=self.tol, maxiter=self.maxiter)
+        res = pcg(problem.A, problem.b(), M.apply, x0=self._start(x0, blocks, M), tol=self.tol,
+                  maxiter=self.maxiter)
         chi2 = self.chi2(res.x, terms)
+        ext = None if self.external is None else list(self.external.a)
         return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
-                                 Ws, beta.copy())
+                                 Ws, beta.copy(), ext)
 
     def fit_beta_map(self, beta0, nside_beta: int, beta_tol: float = 1e-3, step: float = 0.1,
                      max_outer: int = 100, bounds=BETA_RANGE) -> BetaFit:

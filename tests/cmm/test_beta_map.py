@@ -170,7 +170,7 @@ def test_blind_fit_recovers_a_dust_column_no_mbb_describes(geometry):
     W[1:3, 1] *= [1.04, 0.97]
     mm = ComponentMapMaker(acq, Hj(np.einsum("jc,csp->jsp", W, s_true)),
                            np.full(inst.ndet, SIGMA))
-    fit = mm.fit_blind(1.54, tol=1e-4)
+    fit = mm.fit_blind(1.54, tol=1e-6)
     assert fit.converged and fit.beta_d is None
     got = fit.solution.mixing[0]
     assert np.array_equal(got[[0, 3]], W[[0, 3]])                    # the anchors
