@@ -138,8 +138,8 @@ def test_profile_gradient_is_the_derivative_of_the_profile(case):
 @pytest.mark.slow
 def test_beta_map_fit_recovers_the_well_covered_regions(case):
     """From a uniform start at 1.54 (the truth is 1.54 ± 0.1 per region): measured β_d
-    errors 1.6e-3, 1e-4 and < 1e-4 in the three regions holding well-covered pixels, 17
-    trials, 19 s; CMB residual ≤ 6e-4 of its RMS on the well-covered pixels. Regions at
+    errors 1e-4, 5e-4 and 5e-4 in the three regions holding well-covered pixels, 11
+    trials, 15 s. Regions at
     the patch edge (a few pixels, seen by few peaks) keep β_d near the start: the TOD
     hardly constrain them, and the χ² is flat there."""
     mm, s_true, good = case
