@@ -22,6 +22,7 @@ from .device import get_device, list_devices
 from .errors import UserError
 from .io import save_text
 from .workflows.cases import CASES, paper_config, small_config
+from .workflows.cmm import cmm_plan, make_cmm
 from .workflows.forecast import check_forecast, run_forecast
 from .workflows.noise_study import check_noise_study, noise_characterisation
 from .workflows.planning import (
@@ -209,6 +210,34 @@ def _run(args):
 
 
 @_user_errors
+def _cmm(args):
+    """Component map-making of a simulation folder (or, with --dry-run, its plan)."""
+    cfg = config_from_args(args)
+    if args.dry_run:
+        cmm_plan(cfg, source=args.input, out=args.cmmout, force=args.force)
+        return 0
+    made = make_cmm(cfg, source=args.input, out=args.cmmout, force=args.force,
+                    progress=not args.quiet, command=f"qubic-cl {args.command}")
+    r = made.value
+    beta = ("blind mixing" if r.beta_d is None else f"β_d = {r.beta_d:.5f}"
+            if np.ndim(r.beta_d) == 0 else
+            f"β_d map at nside {r.nside_beta}: {np.nanmean(r.beta_d):.5f} on average over "
+            f"{int(np.isfinite(r.beta_d).sum())} pixels")
+    true = "" if r.beta_true is None else f" (sky {r.beta_true:.5f})"
+    print(f"component map-making ({', '.join(r.components)}) in {made.seconds:.1f} s: "
+          f"{beta}{true}, {'converged' if r.converged else 'NOT converged'}, "
+          f"{len(r.history)} outer steps ({r.resumed} done earlier), "
+          f"{sum(r.pcg_iterations)} PCG iterations, χ² per sample {r.chi2_per_sample:.6g}")
+    rms = r.residual_rms()
+    if rms is not None:
+        for name, v in zip(r.components, rms):
+            print(f"  {name}: residual RMS on the patch I/Q/U "
+                  + "/".join(f"{x:.3g}" for x in v) + " uK_CMB")
+    _print_written(made.files)
+    return 0
+
+
+@_user_errors
 def _spectra(args):
     """BB cross-spectra of the reconstructed maps (D_ℓ) and of their residuals (N_ℓ)."""
     cfg = config_from_args(args)
@@ -352,7 +381,7 @@ def _scan(args):
 
 def _dispatch(args) -> int:
     return {"noise": _noise, "devices": _devices, "init": _init, "simulate": _simulate,
-            "reconstruct": _reconstruct, "run": _run, "spectra": _spectra,
+            "reconstruct": _reconstruct, "run": _run, "spectra": _spectra, "cmm": _cmm,
             "fit": _forecast, "forecast": _forecast, "scan": _scan}[args.command](args)
 
 

@@ -97,6 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true",
                    help="replace an earlier reconstruction in the output folder")
     r.add_argument("--ignore-memory", action="store_true", help=_HELP["memory"])
+    cm = sub.add_parser("cmm", help="component map-making: the CMB and dust maps and the "
+                        "dust spectral index fitted from the TOD of a simulation (an "
+                        "interrupted fit resumes after its outer steps done)")
+    _common(cm, "simulation folder (default: the config's 'output')")
+    cm.add_argument("--input", metavar="DIR",
+                    help="folder with tod.h5 and pointing.h5 (default: --out)")
+    cm.add_argument("--cmmout", metavar="DIR", help="output folder (default <out>/cmm)")
+    cm.add_argument("--force", action="store_true",
+                    help="replace an earlier component map-making in the output folder")
+    cm.add_argument("--dry-run", action="store_true",
+                    help="run every check of the run and print its plan; nothing is "
+                         "written")
     sp = sub.add_parser("spectra", help="BB cross-spectra (NaMaster) of the reconstructed "
                         "maps and of their residuals")
     _common(sp, "simulation folder (default: the config's 'output')")

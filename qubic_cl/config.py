@@ -22,12 +22,20 @@ from .errors import UserError
 from .pointing import julian_date
 
 __all__ = ["ConfigError", "InstrumentConfig", "BandConfig", "PointingConfig", "SkyConfig",
-           "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "ScanConfig", "SimulationConfig",
-           "STRATEGIES", "ESTIMATORS", "DUST_MODELS", "apply_overrides"]
+           "NoiseConfig", "MapMakingConfig", "AnalysisConfig", "ScanConfig", "CMMConfig",
+           "SimulationConfig", "STRATEGIES", "ESTIMATORS", "DUST_MODELS", "CMM_COMPONENTS",
+           "CMM_BETA_RANGE", "CMM_MIXINGS", "apply_overrides"]
 
 STRATEGIES = ("random", "repeat", "sweeping", "file")
 #: sky.dust_model (qubic_cl.sky.dust.DUST_MODELS)
 DUST_MODELS = ("mbb", "varying-beta", "decorrelated")
+#: cmm.components: the components component map-making models (qubic_cl.cmm.COMPONENTS),
+#: in the order its files list them
+CMM_COMPONENTS = ("cmb", "dust")
+#: cmm.beta_start: the physical range of β_d of the CMM fit (qubic_cl.cmm.BETA_RANGE)
+CMM_BETA_RANGE = (0.5, 3.0)
+#: cmm.mixing: parametric = the MBB of β_d, T_d fixed | blind = W fitted entry by entry
+CMM_MIXINGS = ("parametric", "blind")
 
 
 class ConfigError(UserError, ValueError):
@@ -138,6 +146,14 @@ BOUNDS = {
     "scan.beta_d_std": Range(0, 1, lo_open=True),
     "scan.decorrelation_ratio": Range(0, 1, lo_open=True, hi_open=True,
                                       note="1: no decorrelation, the mbb sky"),
+    "cmm.beta_start": Range(*CMM_BETA_RANGE, note="the physical range of the fit"),
+    "cmm.nside_beta": Range(0, 8192, note="0: one β_d over the patch"),
+    "cmm.beta_tol": Range(0, 0.5, lo_open=True, hi_open=True),
+    "cmm.beta_step": Range(0, 1, lo_open=True),
+    "cmm.max_outer": Range(3, 500),
+    "cmm.tol": Range(0, 1, lo_open=True, hi_open=True,
+                     note="a relative residual >= 1 stops the PCG before it starts"),
+    "cmm.maxiter": Range(1, 10 ** 6),
 }
 
 
@@ -439,9 +455,43 @@ class ScanConfig:
                  "vectors does not converge with a few tens of realisations)", self.covariance)
 
 
+@dataclass
+class CMMConfig:
+    """Component map-making (``qubic-cl cmm``): the components solved for, the fit of the
+    dust spectral index β_d and its PCG (docs/cmm.md)."""
+
+    components: list = field(default_factory=lambda: ["cmb", "dust"])  # components solved
+                                  # for, among CMM_COMPONENTS; the files list the CMB first
+    beta_start: float = 1.54      # β_d the fit starts from, in the physical range [0.5, 3]
+    nside_beta: int = 0           # HEALPix nside of the β_d map fitted (0: one β_d over the
+                                  # patch); a power of 2 <= nside
+    mixing: str = "parametric"    # parametric: the MBB of β_d (T_d = sky.T_d fixed) | blind:
+                                  # the mixing matrix fitted entry by entry; CMM_MIXINGS
+    beta_tol: float = 1e-3        # the fit stops when its next step would move β_d by less
+    beta_step: float = 0.1        # first trial offset of β_d from beta_start
+    max_outer: int = 30           # most trial β_d (outer steps, one PCG each)
+    tol: float = 1e-8             # relative residual of each PCG
+    maxiter: int = 1000           # largest number of iterations of each PCG
+
+    def validate(self, p="cmm"):
+        comps = self.components
+        _require(isinstance(comps, list) and len(comps) >= 1
+                 and all(c in CMM_COMPONENTS for c in comps)
+                 and len(set(comps)) == len(comps), f"{p}.components",
+                 f"must be a non-empty list of distinct components among "
+                 f"{list(CMM_COMPONENTS)}", comps)
+        _require(self.nside_beta & (self.nside_beta - 1) == 0, f"{p}.nside_beta",
+                 "must be 0 or a power of 2", self.nside_beta)
+        _require(self.mixing in CMM_MIXINGS, f"{p}.mixing", f"must be one of {CMM_MIXINGS}",
+                 self.mixing)
+        _require(self.mixing == "parametric" or self.nside_beta == 0, f"{p}.nside_beta",
+                 "must be 0 with cmm.mixing = 'blind' (a blind mixing matrix has no β_d)",
+                 self.nside_beta)
+
+
 _SECTIONS = {"instrument": InstrumentConfig, "bands": BandConfig, "pointing": PointingConfig,
              "sky": SkyConfig, "noise": NoiseConfig, "mapmaking": MapMakingConfig,
-             "analysis": AnalysisConfig, "scan": ScanConfig}
+             "analysis": AnalysisConfig, "scan": ScanConfig, "cmm": CMMConfig}
 
 
 @dataclass
@@ -459,6 +509,7 @@ class SimulationConfig:
     mapmaking: MapMakingConfig = field(default_factory=MapMakingConfig)
     analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
+    cmm: CMMConfig = field(default_factory=CMMConfig)
 
     def validate(self):
         _check_types(self, "")
@@ -484,6 +535,8 @@ class SimulationConfig:
         _require(a.mask_cut == 0 or a.mask_cut >= m.coverage_cut, "analysis.mask_cut",
                  f"must be 0 or in [mapmaking.coverage_cut = {m.coverage_cut}, 1): the "
                  "spectra mask lies inside the reconstructed patch", a.mask_cut)
+        _require(self.cmm.nside_beta <= self.nside, "cmm.nside_beta",
+                 f"must be 0 or a power of 2 <= nside = {self.nside}", self.cmm.nside_beta)
         return self
 
     # --- TOML ------------------------------------------------------------------------

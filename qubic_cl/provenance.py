@@ -107,6 +107,9 @@ KINDS = {
     "noise-realisation": ("nside", "precision", "instrument", "bands", "pointing", "sky",
                           "noise", "mapmaking"),
     "spectra": (),
+    # component map-making: besides these, the mapmaking keys it uses (the reconstruction's
+    # sub-bands, the patch) are its ``extra`` settings
+    "cmm": ("nside", "precision", "instrument", "bands", "pointing", "sky", "noise", "cmm"),
 }
 #: the FITS header card of the record
 FITS_CARD = "QCL_PROD"

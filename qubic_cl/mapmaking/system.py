@@ -36,7 +36,7 @@ from .problem import FocalPlaneTerm, PixelSet, SpectralImagingProblem
 from .resolution import effective_frequency, effective_fwhm, scalar_response
 
 __all__ = ["System", "batch_rhs", "build_system", "check_inputs", "check_truth",
-           "make_preconditioner"]
+           "inverse_noise", "make_preconditioner"]
 
 
 def check_inputs(cfg, pointing, tods, rows=None):
@@ -61,6 +61,15 @@ def check_inputs(cfg, pointing, tods, rows=None):
     if missing:
         raise ValueError(f"tod: no data for band(s) {sorted(missing)}")
 
+
+
+def inverse_noise(cfg, sigma, pointing, acq) -> InvN:
+    """N⁻¹ on the device of one focal plane of ``cfg``: the white level σ (ndet,) [W] per
+    sample, with the 1/f noise of ``[noise]`` (fknee, fslope), for the TOD of ``acq``
+    (its padding and precision)."""
+    n = cfg.noise
+    return InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
+                nsamp_pad=acq.nsamp_pad, dtype=acq.dtype)
 
 
 def check_truth(cfg, true_maps):
@@ -201,9 +210,7 @@ def build_system(cfg, pointing, tods: dict, true_maps: dict | None = None,
                                            per_subfrequency_maps=True, dtype=dtype)
             corrections[band] = Hj(corr)
             tod = tod - corrections[band]
-        n = cfg.noise
-        invn = InvN(sigma, pointing.nsamp, pointing.period, n.fknee, n.fslope,
-                    nsamp_pad=acq.nsamp_pad, dtype=dtype)
+        invn = inverse_noise(cfg, sigma, pointing, acq)
         terms.append(FocalPlaneTerm(acq, invn, tod, slice(k * nrec, (k + 1) * nrec), conv,
                                     comm))
         acqs.append(acq)

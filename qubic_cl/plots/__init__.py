@@ -3,6 +3,7 @@
 * :mod:`.maps` — gnomonic views of input, output and residual IQU sub-band maps; residual
   RMS radial profiles;
 * :mod:`.convergence` — PCG residual against iteration and time;
+* :mod:`.cmm` — the outer steps of a component map-making fit (β_d, profile χ²);
 * :mod:`.spectra` — BB spectra of maps; debiased cross-spectra against a model;
 * :mod:`.triangle` — posterior triangle plot, with a Fisher forecast over it;
 * :mod:`.correlations` — correlation matrices, noise C(θ);
@@ -17,6 +18,7 @@ canvas (no pyplot, no display, the global backend untouched), writes the PNG ato
 The numbers they draw come from elsewhere (e.g. the radial profiles from
 :func:`qubic_cl.mapmaking.profiles.radial_profile`).
 """
+from .cmm import plot_beta_history
 from .convergence import plot_convergence
 from .correlations import (
     plot_angular_correlation,
@@ -30,6 +32,7 @@ from .spectra import plot_bb_data_model, plot_bb_spectra
 from .triangle import plot_triangle
 
 __all__ = ["plot_angular_correlation", "plot_band_correlation_matrix", "plot_bb_data_model",
+           "plot_beta_history",
            "plot_bb_spectra", "plot_convergence", "plot_correlation_matrix", "plot_maps",
            "plot_radial_profile", "plot_reconstruction", "plot_scan",
            "plot_triangle"]

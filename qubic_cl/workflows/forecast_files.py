@@ -178,6 +178,7 @@ def _fingerprint(cfg) -> dict:
     d = cfg.to_dict() if not isinstance(cfg, dict) else copy.deepcopy(cfg)
     d.pop("analysis", None)
     d.pop("output", None)
+    d.pop("cmm", None)                  # component map-making is not part of a forecast
     for key in SOLVER_KEYS:
         d.get("mapmaking", {}).pop(key, None)
     return json.loads(json.dumps(d))
