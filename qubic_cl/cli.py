@@ -93,8 +93,9 @@ def _user_errors(command):
             signum = getattr(exc, "signum", signal.SIGINT)
             by = "" if signum == signal.SIGINT else f" by {signal.Signals(signum).name}"
             _tell(f"interrupted{by}: finished files are kept and no file is half-written; "
-                  "the same command resumes a reconstruction from its PCG checkpoint and a "
-                  "Monte-Carlo from its last realisation")
+                  "the same command resumes a reconstruction from its PCG checkpoint, a "
+                  "component map-making from its outer steps and a Monte-Carlo from its "
+                  "last realisation")
             return 128 + signum
     return wrapper
 

@@ -176,6 +176,14 @@ def check_cmm(cfg) -> None:
         raise CMMError("sky.smoothing: component map-making models peaks without a beam; "
                        "the simulated sub-maps were smoothed at each sub-frequency's "
                        "resolution: simulate with sky.smoothing = false")
+    # the β_d map and the blind mixing are methods of the library to come: refused by
+    # name, not as a defect, by a version without them
+    for key, on, method in (("cmm.nside_beta", c.nside_beta > 0, "fit_beta_map"),
+                            ("cmm.mixing", c.mixing == "blind", "fit_blind")):
+        if on and not hasattr(ComponentMapMaker, method):
+            raise ConfigError(f"{key}: this version of qubic_cl fits one β_d over the patch "
+                              f"only (ComponentMapMaker.{method} is not there): set "
+                              "cmm.nside_beta = 0 and cmm.mixing = 'parametric'")
     missing = [name for name, there in (("dust", True), ("cmb", sky.cmb))
                if there and name not in c.components]
     if missing:
