@@ -39,6 +39,7 @@ from ..cmm import (
     ComponentSolution,
     check_components,
     mixing_matrix,
+    subfrequency_acquisition,
 )
 from ..config import CMM_BETA_RANGE, CMM_COMPONENTS, ConfigError
 from ..errors import UserError
@@ -289,13 +290,16 @@ def cmm_plan(cfg, source=None, out=None, force: bool = False, log=print) -> dict
     through ``log``; writes nothing. Returns {"out", "resume", "components", "bands"}."""
     prep = _prepare(cfg, source, out, force)
     c, comps = cfg.cmm, _components(cfg)
+    _, tods, _, _, pixels = _system(cfg, prep.data, comps)
+    _check_determined(len(comps), pixels.size, tods)
     how = ("one β_d over the patch" if c.nside_beta == 0 and c.mixing == "parametric" else
            f"a β_d map at nside {c.nside_beta}" if c.mixing == "parametric" else
            "a blind mixing matrix")
     nsub = cfg.mapmaking.nsub_out or cfg.bands.nsub
     log(f"qubic-cl cmm: components {', '.join(comps)} ({how}), bands {cfg.bands.bands} GHz "
         f"x {nsub} sub-frequencies, {cfg.instrument.ndet} detectors/band x "
-        f"{prep.data.pointing.nsamp} samples, nside {cfg.nside}, {cfg.precision}")
+        f"{prep.data.pointing.nsamp} samples, nside {cfg.nside}: {len(comps) * 3 * pixels.size}"
+        f" unknowns ({pixels.size} pixels reached), solved in float64")
     log(f"fit: β_d from {c.beta_start} (first step {c.beta_step}, stop at |Δβ| < "
         f"{c.beta_tol}), at most {c.max_outer} outer steps of one PCG each (tol {c.tol:g}, "
         f"at most {c.maxiter} iterations)")
@@ -342,23 +346,46 @@ class _ResumableMapMaker(ComponentMapMaker):
                 self.steps.save(key, sol.pcg.x, sol.chi2, sol.pcg.niter, sol.pcg.converged,
                                 seconds, sol.mixing)
         if self.log is not None:
-            beta = "" if sol.beta_d is None else f"β_d = {sol.beta_d:.5f}: "
+            beta = (f"β_d = {sol.beta_d:.5f}: " if sol.beta_d is not None
+                    and np.ndim(sol.beta_d) == 0 else "")
             self.log(f"  outer step {len(self.calls)}: {beta}χ² per sample "
                      f"{sol.chi2_per_sample:.6g}, {sol.pcg.niter} PCG iterations"
                      + (" (done earlier)" if self.calls[-1] is not None else ""))
         return sol
 
 
-def _check_determined(mm):
+def _system(cfg, data, comps) -> tuple:
+    """Per band of ``cfg``: the mixing acquisition (float64, W the MBB at
+    ``cmm.beta_start``), the TOD [W], σ [W] and N⁻¹ of the simulation ``data``; and the
+    sorted RING pixels some peak of some band reaches (the unknowns)."""
+    acqs, tods, sigmas, invns = [], [], [], []
+    seen = np.zeros(12 * cfg.nside ** 2, bool)
+    for band in cfg.bands.bands:
+        inst = QubicInstrument.from_config(cfg, band)
+        sb = SubBands.from_config(cfg, band, reconstruction=True)
+        W = mixing_matrix(sb.nu, cfg.cmm.beta_start, cfg.sky.T_d, comps)
+        acq = Acquisition(inst, data.pointing, cfg.nside, sb.nu, sb.dnu, mixing=W,
+                          dtype=SOLVE_DTYPE)
+        tod, sigma = data.tods[band]
+        acqs.append(acq)
+        tods.append(tod)
+        sigmas.append(sigma)
+        invns.append(inverse_noise(cfg, np.asarray(sigma, np.float64), data.pointing, acq))
+        h = subfrequency_acquisition(acq)
+        seen |= np.abs(h.T(np.ones(h.shapeout)).reshape(h.nmap, 3, -1)[:, 0]).sum(0) > 0
+    return acqs, tods, sigmas, invns, np.flatnonzero(seen)
+
+
+def _check_determined(ncomp: int, npix: int, tods) -> None:
     """CMMError when the system has more unknowns than samples: every β_d then fits the
     data (χ² ≈ 0 along a whole null space), so neither β_d nor the maps are determined."""
-    nunk = mm.ncomp * 3 * mm.pixels.n
-    if nunk >= mm.nsamples:
+    nunk, nsamples = ncomp * 3 * npix, sum(np.size(t) for t in tods)
+    if nunk >= nsamples:
         raise CMMError(
-            f"the component system has {nunk} unknowns ({mm.ncomp} components x I, Q, U x "
-            f"{mm.pixels.n} pixels reached) for {mm.nsamples} samples: β_d is not "
-            "determined; observe more samples (pointing.npointings, instrument.ndet) or "
-            "solve for fewer pixels (nside)")
+            f"the component system has {nunk} unknowns ({ncomp} components x I, Q, U x "
+            f"{npix} pixels reached) for {nsamples} samples: β_d is not determined; observe "
+            "more samples (pointing.npointings, instrument.ndet) or solve for fewer pixels "
+            "(nside)")
 
 
 def _fit(mm, c):
@@ -387,21 +414,11 @@ def make_cmm(cfg, source=None, out=None, force: bool = False, progress: bool = T
     if cfg.precision != "float64":
         log(f"note: the component solve runs in float64 (precision = {cfg.precision!r} is "
             "the simulation's)")
-    acqs, tods, sigmas, invns = [], [], [], []
-    for band in cfg.bands.bands:
-        inst = QubicInstrument.from_config(cfg, band)
-        sb = SubBands.from_config(cfg, band, reconstruction=True)
-        W = mixing_matrix(sb.nu, c.beta_start, cfg.sky.T_d, comps)
-        acq = Acquisition(inst, data.pointing, cfg.nside, sb.nu, sb.dnu, mixing=W,
-                          dtype=SOLVE_DTYPE)
-        tod, sigma = data.tods[band]
-        acqs.append(acq)
-        tods.append(tod)
-        sigmas.append(sigma)
-        invns.append(inverse_noise(cfg, np.asarray(sigma, np.float64), data.pointing, acq))
+    acqs, tods, sigmas, invns, pixels = _system(cfg, data, comps)
+    _check_determined(len(comps), pixels.size, tods)    # before the folder is touched
     mm = _ResumableMapMaker(acqs, tods, sigmas, invns, components=comps, T_d=cfg.sky.T_d,
-                            tol=c.tol, maxiter=c.maxiter, log=log if progress else None)
-    _check_determined(mm)                 # before the folder is made or touched
+                            pixels=pixels, tol=c.tol, maxiter=c.maxiter,
+                            log=log if progress else None)
     out = folders.output_folder(prep.out, "CMM folder (--cmmout)")
     with folders.claim(out, command, log=log):
         # the outer steps of an earlier fit go with --force; the product stays until the

@@ -124,7 +124,7 @@ def test_dry_run_checks_and_writes_nothing(world, capsys):
     before = snapshot(world / "bare")
     assert main(["cmm", "--out", str(world / "bare"), "--dry-run"] + CMM) == 0
     text = capsys.readouterr().out
-    assert "components cmb, dust (one β_d over the patch)" in text
+    assert "components cmb, dust (one β_d over the patch)" in text and "unknowns" in text
     assert "nothing written (--dry-run)" in text
     assert snapshot(world / "bare") == before and not (world / "bare" / "cmm").exists()
     # what the run refuses, the dry-run refuses: the finished product without --force
@@ -167,6 +167,8 @@ def test_an_undetermined_system_is_refused(tmp_path, capsys):
     assert main(["cmm", "--out", str(out)] + SMALL) == 2
     err = capsys.readouterr().err
     assert "unknowns" in err and "β_d is not determined" in err and err.count("\n") == 1
+    assert main(["cmm", "--out", str(out), "--dry-run"] + SMALL) == 2     # the dry-run too
+    assert "β_d is not determined" in capsys.readouterr().err
     assert snapshot(out) == before and not (out / "cmm").exists()
 
 
