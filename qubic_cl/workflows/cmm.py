@@ -65,8 +65,8 @@ __all__ = ["CMMResult", "check_cmm", "cmm_plan", "make_cmm", "true_components"]
 SOLVE_DTYPE = np.float64
 #: the mapmaking keys component map-making uses (the rest of [mapmaking] is the FMM's)
 MAPMAKING_KEYS = ("nsub_out", "rule_out", "coverage_cut")
-#: the sky keys whose value in the simulation must be the configuration's (all of them:
-#: the truth of the residuals and the checks of :func:`check_cmm` are computed from it)
+#: the advice of a sky key that differs from the simulation's (every sky key must be its
+#: value: the truth of the residuals and the checks of :func:`check_cmm` come from it)
 _HINT = ("component map-making compares its maps with the sky of the configuration: give "
          "the simulation's own configuration (its config.toml)")
 

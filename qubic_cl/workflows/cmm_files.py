@@ -34,7 +34,7 @@ from ..mapmaking.files import versions
 from ..sky.seds import NU0_DUST
 
 __all__ = ["CHECKPOINT", "PRODUCT_FILES", "CMMData", "OuterSteps", "component_columns",
-           "load_cmm", "write_cmm"]
+           "load_cmm", "read_beta", "write_beta", "write_cmm"]
 
 #: the files of a CMM product, and the folder of the outer steps kept until it is written
 PRODUCT_FILES = ("components.fits", "beta.fits", "cmm.json", "components.png",
@@ -76,14 +76,16 @@ def write_cmm(result, cfg, out, product: dict) -> list:
                                          ("NU0DUST", NU0_DUST / 1e9,
                                           "[GHz] reference frequency of the dust map"),
                                          ("TUNITS", "uK_CMB", "units of every column")])]
-    written.append(_write_beta(out / "beta.fits", result.beta_d, product))
+    written.append(write_beta(out / "beta.fits", result.beta_d, product))
     meta = dict(product=product, **result.record(), configuration=cfg.to_dict(),
                 versions=versions())
     written.append(io.save_text(out / "cmm.json", json.dumps(_jsonable(meta), indent=2)))
     return written
 
 
-def _write_beta(path: Path, beta_d, product: dict) -> Path:
+def write_beta(path: Path, beta_d, product: dict) -> Path:
+    """``beta.fits`` (module docstring) of ``beta_d`` (a number, an (12 nside²,) map with
+    NaN where unconstrained, or None: NaN) carrying the record ``product``."""
     from astropy.io import fits
     card = json.dumps(product)
     if beta_d is None:                       # blind mixing: no β_d
@@ -138,10 +140,12 @@ def load_cmm(folder) -> CMMData:
     if len(comps) != maps.shape[0]:
         raise InputFileError(f"{folder / 'cmm.json'} lists the components {list(comps)}, "
                              f"{folder / 'components.fits'} holds {maps.shape[0]}")
-    return CMMData(maps, comps, _read_beta(folder / "beta.fits"), meta, product)
+    return CMMData(maps, comps, read_beta(folder / "beta.fits"), meta, product)
 
 
-def _read_beta(path: Path):
+def read_beta(path: Path):
+    """β_d of a file of :func:`write_beta`: a float (None for NaN) or a map, NaN where
+    unconstrained."""
     from astropy.io import fits
     try:
         with fits.open(path) as hdus:

@@ -189,3 +189,20 @@ def test_the_table_uses_the_names_and_range_of_the_library():
     assert config.CMM_BETA_RANGE == cmm.BETA_RANGE
     assert config.BOUNDS["cmm.beta_start"].lo == cmm.BETA_RANGE[0]
     assert SimulationConfig().cmm.components == ["cmb", "dust"]
+
+
+def test_the_beta_file_holds_one_value_or_a_map(tmp_path):
+    """beta.fits: one β_d as a one-row table, a map as a HEALPix map with UNSEEN where
+    unconstrained; read back as a float or a map with NaN there."""
+    from qubic_cl.workflows.cmm_files import read_beta, write_beta
+    product = {"kind": "cmm", "id": "0" * 16}
+    write_beta(tmp_path / "one.fits", 1.5432, product)
+    assert read_beta(tmp_path / "one.fits") == 1.5432
+    beta = np.full(12 * 2 ** 2, 1.6)
+    beta[:5] = np.nan
+    write_beta(tmp_path / "map.fits", beta, product)
+    back = read_beta(tmp_path / "map.fits")
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(beta))
+    np.testing.assert_array_equal(back[5:], beta[5:])
+    for name in ("one.fits", "map.fits"):
+        assert provenance.read_product(tmp_path / name) == product
