@@ -137,11 +137,20 @@ def test_plot_bb_spectra(tmp_path, rng):
     assert not (tmp_path / "bad.png").exists()
 
 
+def test_plot_beta_history(tmp_path):
+    path = plots.plot_beta_history(tmp_path / "beta.png", [1.54, 1.64, 1.40, 1.539],
+                                   [0.9, 0.95, 1.1, 0.8999], beta_fit=1.539, beta_true=1.54)
+    check_png(path, tmp_path)
+    with pytest.raises(ValueError, match="one value per outer step"):
+        plots.plot_beta_history(tmp_path / "bad.png", [1.5, 1.6], [0.9])
+    assert not (tmp_path / "bad.png").exists()
+
+
 def test_package_exports_every_figure():
     names = {"plot_maps", "plot_radial_profile", "plot_convergence", "plot_bb_spectra",
              "plot_bb_data_model", "plot_triangle", "plot_correlation_matrix",
              "plot_angular_correlation", "plot_band_correlation_matrix", "plot_reconstruction",
-             "plot_scan"}
+             "plot_scan", "plot_beta_history"}
     assert set(plots.__all__) == names
     assert all(callable(getattr(plots, n)) for n in names)
 
