@@ -32,7 +32,6 @@ from .spectra import plot_bb_data_model, plot_bb_spectra
 from .triangle import plot_triangle
 
 __all__ = ["plot_angular_correlation", "plot_band_correlation_matrix", "plot_bb_data_model",
-           "plot_beta_history",
-           "plot_bb_spectra", "plot_convergence", "plot_correlation_matrix", "plot_maps",
-           "plot_radial_profile", "plot_reconstruction", "plot_scan",
-           "plot_triangle"]
+           "plot_bb_spectra", "plot_beta_history", "plot_convergence",
+           "plot_correlation_matrix", "plot_maps", "plot_radial_profile",
+           "plot_reconstruction", "plot_scan", "plot_triangle"]
