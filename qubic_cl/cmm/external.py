@@ -91,14 +91,25 @@ class ExternalTerm:
     def reduce(self, y):
         return y
 
+    # sums in a fixed order (not einsum, whose rounding may change with the arrays'
+    # alignment): a resumed fit repeats its solves bit for bit
     def model(self, x, k: int) -> np.ndarray:
         """a_k · x (3, n) for the packed unknowns x (ncomp, 3, n)."""
-        return np.einsum("nc,cin->in", self._rows(self.a[k]), x)
+        a = self._rows(self.a[k])
+        out = np.zeros(np.shape(x)[1:])
+        for c in range(self.ncomp):
+            out += a[:, c] * x[c]
+        return out
+
+    def _spread(self, k: int, v) -> np.ndarray:
+        """a_k ⊗ v (ncomp, 3, n) for v (3, n)."""
+        a = self._rows(self.a[k])
+        return np.stack([a[:, c] * v for c in range(self.ncomp)])
 
     def hthn_packed(self, x, pixels) -> np.ndarray:
         y = np.zeros_like(np.asarray(x, np.float64))
         for k, w in enumerate(self.w):
-            y += np.einsum("nc,in->cin", self._rows(self.a[k]), w * self.model(x, k))
+            y += self._spread(k, w * self.model(x, k))
         return y
 
     def hthn_packed_batch(self, X, pixels) -> np.ndarray:
@@ -107,7 +118,7 @@ class ExternalTerm:
     def _b_packed(self, maps) -> np.ndarray:
         out = np.zeros((self.ncomp, 3, self.pixels.n))
         for k, (w, m) in enumerate(zip(self.w, maps)):
-            out += np.einsum("nc,in->cin", self._rows(self.a[k]), w * m)
+            out += self._spread(k, w * m)
         return out
 
     def rhs(self, nmaps, x_out=None) -> np.ndarray:

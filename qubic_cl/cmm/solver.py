@@ -29,12 +29,14 @@ pixels its peaks reach and nothing constrains the sky outside them (no Planck da
 """
 from __future__ import annotations
 
+import hashlib
 import time
 
 import healpy as hp
 import numpy as np
 
 from ..mapmaking.blocks import coupled_block_diagonal, coupled_to_full
+from ..mapmaking.cg import PCGResult
 from ..mapmaking.pcg import pcg
 from ..mapmaking.preconditioner import CoupledBlockPreconditioner
 from ..mapmaking.problem import FocalPlaneTerm, PixelSet, SpectralImagingProblem
@@ -51,6 +53,16 @@ from .spatial import MixedTerm, PixelMixing, beta_regions, check_nside_beta, mix
 __all__ = ["ComponentMapMaker"]
 
 GOLDEN = 0.5 * (1 + 5 ** 0.5)
+
+
+def _key(kind: str, arrays, x0) -> str:
+    """SHA-1 naming one solve: what it is given (the mixing arrays) and its warm start."""
+    h = hashlib.sha1(kind.encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    if x0 is not None:
+        h.update(b"x0" + np.ascontiguousarray(x0, np.float64).tobytes())
+    return h.hexdigest()
 
 
 class ComponentMapMaker:
@@ -79,6 +91,15 @@ class ComponentMapMaker:
         (Planck-like maps of the sky at their frequencies, weighted outside the patch):
         their term joins the system and the χ² (:mod:`qubic_cl.cmm.external`), and
         ``nsamples`` counts their weighted values at the unknowns as data too.
+
+    Two attributes let a caller keep the solves of a fit (to resume it): ``steps``, None
+    or a store with ``key in steps``, ``steps[key]`` (a mapping with ``x``, ``chi2``,
+    ``niter``, ``converged``, ``seconds``) and ``steps.save(key, x, chi2, niter,
+    converged, seconds, mixing)``, where ``key`` names what one solve is given (the
+    mixing and the warm start): a solve found there is read back instead of solved, so
+    a fit that reads its earlier solves back takes the same steps; ``on_solve``, None or
+    ``f(solution, earlier_seconds)`` called after every solve (``earlier_seconds`` None
+    for a solve of this run).
     """
 
     def __init__(self, acqs, tods, sigmas, invns=None, components=("cmb", "dust"),
@@ -105,6 +126,7 @@ class ComponentMapMaker:
         self.T_d, self.nu0 = float(T_d), float(nu0)
         mixing_matrix(acqs[0].nu, 1.5, self.T_d, self.components, self.nu0)   # T_d, nu0
         self.acqs, self.tol, self.maxiter, self.rcond = acqs, float(tol), int(maxiter), rcond
+        self.steps, self.on_solve = None, None
         self.sigmas, self.terms = [], []
         for k, (a, d, s) in enumerate(zip(acqs, tods, sigmas)):
             d = np.asarray(d, np.float64)
@@ -200,9 +222,14 @@ class ComponentMapMaker:
             return None
         nc = self.ncomp
         full = coupled_to_full(np.sum(blocks, axis=0), nc)               # (n, 3nc, 3nc)
-        v = np.asarray(x0, np.float64).reshape(3 * nc, -1).T             # (n, 3nc)
-        Bx = np.einsum("nab,nb->na", full, v).T.reshape(nc, 3, -1)
-        return M.apply(Bx)
+        v = np.asarray(x0, np.float64).reshape(3 * nc, -1)               # (3nc, n)
+        # B x summed in a fixed order (a resumed fit repeats its solves bit for bit; the
+        # einsum's reduction order may change with the arrays' alignment)
+        Bx = np.zeros_like(v)
+        for a in range(3 * nc):
+            for b in range(3 * nc):
+                Bx[a] += full[:, a, b] * v[b]
+        return M.apply(Bx.reshape(nc, 3, -1))
 
     # --- the fixed-β solve ---------------------------------------------------------------
     def _residuals(self, x, terms=None):
@@ -252,15 +279,34 @@ class ComponentMapMaker:
             self.external.set_mixing(list(np.asarray(rows, np.float64)))
         for a, W in zip(self.acqs, Ws):
             a.set_mixing(W)
-        blocks = self._blocks(Ws)
-        M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
-        b = self.problem.b()
-        res = pcg(self.problem.A, b, M.apply, x0=self._start(x0, blocks, M), tol=self.tol,
-                  maxiter=self.maxiter)
-        chi2 = self.chi2(res.x)
         ext = None if self.external is None else np.array(self.external.a)
-        return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
-                                 Ws, None if beta_d is None else float(beta_d), ext)
+        key = _key("W", Ws + ([] if ext is None else [ext]), x0)
+        res, chi2, earlier = self._pcg(key, self.problem, lambda: self._blocks(Ws), x0,
+                                       lambda x: self.chi2(x), Ws)
+        sol = ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
+                                Ws, None if beta_d is None else float(beta_d), ext)
+        if self.on_solve is not None:
+            self.on_solve(sol, earlier)
+        return sol
+
+    def _pcg(self, key, problem, blocks, x0, chi2, mixing):
+        """(PCGResult, χ², seconds of an earlier run or None) of one solve at the mixing the
+        operators hold: read back from ``steps`` when there, else solved (and saved)."""
+        if self.steps is not None and key in self.steps:
+            st = self.steps[key]
+            res = PCGResult(np.asarray(st["x"], np.float64), bool(st["converged"]),
+                            int(st["niter"]))
+            return res, float(st["chi2"]), float(st["seconds"])
+        t0 = time.perf_counter()
+        blocks = blocks()
+        M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
+        res = pcg(problem.A, problem.b(), M.apply, x0=self._start(x0, blocks, M), tol=self.tol,
+                  maxiter=self.maxiter)
+        c = chi2(res.x)
+        if self.steps is not None:
+            self.steps.save(key, res.x, c, res.niter, res.converged, time.perf_counter() - t0,
+                            mixing)
+        return res, c, None
 
     # --- a β_d map: the per-pixel mixing E on the host, H_β = H_sub E ---------------------
     def beta_region(self, nside_beta: int) -> np.ndarray:
@@ -302,22 +348,26 @@ class ComponentMapMaker:
         _, terms, problem = self._map_system(nside_beta)
         Ws = [mixing_regions(a.nu, beta, self.T_d, self.components, self.nu0)
               for a in self.acqs]
-        blocks = []
-        for t, C, W in zip(terms, self.sub_blocks, Ws):
+        for t, W in zip(terms, Ws):
             t.E.set_mixing(W)
-            blocks.append(t.reduce(component_blocks(C, t.E.pixel_mixing(self.pixels.pixels))))
         if self.external is not None:
             rows = mixing_regions(self.external.nu, beta, self.T_d, self.components,
                                   self.nu0)[terms[0].E.region[self.pixels.pixels]]
             self.external.set_mixing([rows[:, k] for k in range(rows.shape[1])])
-            blocks.append(self.external.blocks())
-        M = CoupledBlockPreconditioner(blocks, self.pixels.pixels, self.ncomp, rcond=self.rcond)
-        res = pcg(problem.A, problem.b(), M.apply, x0=self._start(x0, blocks, M), tol=self.tol,
-                  maxiter=self.maxiter)
-        chi2 = self.chi2(res.x, terms)
+
+        def blocks():
+            out = [t.reduce(component_blocks(C, t.E.pixel_mixing(self.pixels.pixels)))
+                   for t, C in zip(terms, self.sub_blocks)]
+            return out + ([] if self.external is None else [self.external.blocks()])
+
+        res, chi2, earlier = self._pcg(_key("beta_map", [beta], x0), problem, blocks, x0,
+                                       lambda x: self.chi2(x, terms), Ws)
         ext = None if self.external is None else list(self.external.a)
-        return ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
-                                 Ws, beta.copy(), ext)
+        sol = ComponentSolution(self.pixels.unpack(res.x), res, chi2, chi2 / self.nsamples,
+                                Ws, beta.copy(), ext)
+        if self.on_solve is not None:
+            self.on_solve(sol, earlier)
+        return sol
 
     def fit_beta_map(self, beta0, nside_beta: int, beta_tol: float = 1e-3, step: float = 0.1,
                      max_outer: int = 100, bounds=BETA_RANGE) -> BetaFit:

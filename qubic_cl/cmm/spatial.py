@@ -132,16 +132,31 @@ class MixedTerm:
     def _Wp(self):
         return self.E.pixel_mixing(self.pixels)                  # (n, nsub, ncomp)
 
+    @staticmethod
+    def _mix(Wp, x):
+        """(..., ncomp, 3, n) → (..., nsub, 3, n), summed over c in order (fixed rounding:
+        a resumed fit repeats its solves bit for bit)."""
+        out = np.zeros(x.shape[:-3] + (Wp.shape[1],) + x.shape[-2:])
+        for c in range(Wp.shape[2]):
+            out += Wp[:, :, c].T[:, None, :] * x[..., c:c + 1, :, :]
+        return out
+
+    @staticmethod
+    def _unmix(Wp, y):
+        """(..., nsub, 3, n) → (..., ncomp, 3, n), the transpose of :meth:`_mix`."""
+        out = np.zeros(y.shape[:-3] + (Wp.shape[2],) + y.shape[-2:])
+        for j in range(Wp.shape[1]):
+            out += Wp[:, j, :].T[:, None, :] * y[..., j:j + 1, :, :]
+        return out
+
     def hthn_packed(self, x, pixels) -> np.ndarray:
         """Eᵀ H_subᵀ N⁻¹ H_sub E x for x (ncomp, 3, n) on ``pixels`` (the unknowns')."""
         Wp = self._Wp()
-        y = self.inner.hthn_packed(np.einsum("njc,cin->jin", Wp, x), pixels)
-        return np.einsum("njc,jin->cin", Wp, y)
+        return self._unmix(Wp, self.inner.hthn_packed(self._mix(Wp, x), pixels))
 
     def hthn_packed_batch(self, X, pixels) -> np.ndarray:
         Wp = self._Wp()
-        Y = self.inner.hthn_packed_batch(np.einsum("njc,kcin->kjin", Wp, X), pixels)
-        return np.einsum("njc,kjin->kcin", Wp, Y)
+        return self._unmix(Wp, self.inner.hthn_packed_batch(self._mix(Wp, X), pixels))
 
     def rhs(self, nmaps, x_out=None) -> np.ndarray:
         """Eᵀ H_subᵀ N⁻¹ d (ncomp, 3, npix) (no sky fixed outside the unknowns)."""

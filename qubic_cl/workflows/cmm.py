@@ -36,7 +36,6 @@ from ..cmm import (
     BETA_RANGE,
     COMPONENTS,
     ComponentMapMaker,
-    ComponentSolution,
     check_components,
     mixing_matrix,
     subfrequency_acquisition,
@@ -45,7 +44,6 @@ from ..config import CMM_BETA_RANGE, CMM_COMPONENTS, ConfigError
 from ..errors import UserError
 from ..instrument.bands import SubBands
 from ..instrument.instrument import QubicInstrument
-from ..mapmaking.pcg import PCGResult
 from ..mapmaking.system import inverse_noise
 from ..operators.acquisition import Acquisition
 from ..plots import plot_beta_history, plot_maps
@@ -123,10 +121,8 @@ class CMMResult:
         """The entries of ``cmm.json`` (module ``cmm_files``) but the product, the
         configuration and the versions."""
         rms = self.residual_rms()
-        beta = self.beta_d
         return dict(
-            beta_d=None if beta is None else (float(beta) if np.ndim(beta) == 0
-                                              else np.asarray(beta).tolist()),
+            beta_d=_number(self.beta_d),
             converged=bool(self.converged), mode=self.mode, nside_beta=self.nside_beta,
             outer_iterations=len(self.history), pcg_iterations=self.pcg_iterations,
             chi2_per_sample=float(self.chi2_per_sample),
@@ -135,7 +131,9 @@ class CMMResult:
                      for s, t in zip(self.history, self.step_seconds)],
             seconds=float(self.seconds), resumed_steps=int(self.resumed),
             components=list(self.components), nu0_dust_GHz=NU0_DUST / 1e9,
-            mixing={str(b): np.asarray(W).tolist() for b, W in self.mixing.items()},
+            # a β_d map's W (one per region) follows from beta_d: not repeated here
+            mixing=None if self.nside_beta > 0 else
+            {str(b): np.asarray(W).tolist() for b, W in self.mixing.items()},
             beta_d_true=self.beta_true,
             residual_rms_patch=None if rms is None else
             {c: r.tolist() for c, r in zip(self.components, rms)},
@@ -144,7 +142,14 @@ class CMMResult:
 
 
 def _number(v):
-    return float(v) if np.ndim(v) == 0 else np.asarray(v, float).tolist()
+    """A β_d for JSON: None (blind), a float, or a list with null where it is NaN (a
+    region without unknowns)."""
+    if v is None:
+        return None
+    v = np.asarray(v, float)
+    if v.ndim == 0:
+        return float(v) if np.isfinite(v) else None
+    return [float(x) if np.isfinite(x) else None for x in v]
 
 
 def _components(cfg) -> tuple:
@@ -177,14 +182,6 @@ def check_cmm(cfg) -> None:
         raise CMMError("sky.smoothing: component map-making models peaks without a beam; "
                        "the simulated sub-maps were smoothed at each sub-frequency's "
                        "resolution: simulate with sky.smoothing = false")
-    # the β_d map and the blind mixing are methods of the library to come: refused by
-    # name, not as a defect, by a version without them
-    for key, on, method in (("cmm.nside_beta", c.nside_beta > 0, "fit_beta_map"),
-                            ("cmm.mixing", c.mixing == "blind", "fit_blind")):
-        if on and not hasattr(ComponentMapMaker, method):
-            raise ConfigError(f"{key}: this version of qubic_cl fits one β_d over the patch "
-                              f"only (ComponentMapMaker.{method} is not there): set "
-                              "cmm.nside_beta = 0 and cmm.mixing = 'parametric'")
     missing = [name for name, there in (("dust", True), ("cmb", sky.cmb))
                if there and name not in c.components]
     if missing:
@@ -311,47 +308,18 @@ def cmm_plan(cfg, source=None, out=None, force: bool = False, log=print) -> dict
 
 # --- the run ------------------------------------------------------------------------------
 
-class _ResumableMapMaker(ComponentMapMaker):
-    """A ComponentMapMaker whose solves are kept as outer steps (:class:`OuterSteps`): a
-    solve already done is read back instead of solved again. Every solve is
-    deterministic, so the fit that reads them back takes the same steps. ``log``: a line
-    after each solve, or None."""
-
-    def __init__(self, *args, steps: OuterSteps | None = None, log=None, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.steps, self.log = steps, log
-        #: per solve of this run, in order: the seconds of an earlier run, or None
-        self.calls: list = []
-
-    def solve(self, beta_d=None, mixing=None, x0=None, **kwargs):
-        key = None if kwargs or self.steps is None else OuterSteps.key(beta_d, mixing)
-        if key is not None and key in self.steps:
-            s = self.steps[key]
-            Ws = self.steps.mixing(key)
-            for a, W in zip(self.acqs, Ws):
-                a.set_mixing(W)
-            x = np.asarray(s["x"], np.float64)
-            chi2 = float(s["chi2"])
-            self.calls.append(float(s["seconds"]))
-            res = PCGResult(x, bool(s["converged"]), int(s["niter"]))
-            sol = ComponentSolution(self.pixels.unpack(x), res, chi2, chi2 / self.nsamples,
-                                    Ws, None if beta_d is None or np.ndim(beta_d)
-                                    else float(beta_d))
-        else:
-            t0 = time.perf_counter()
-            sol = super().solve(beta_d, mixing, x0, **kwargs)
-            seconds = time.perf_counter() - t0
-            self.calls.append(None)
-            if key is not None:
-                self.steps.save(key, sol.pcg.x, sol.chi2, sol.pcg.niter, sol.pcg.converged,
-                                seconds, sol.mixing)
-        if self.log is not None:
+def _step_log(calls: list, log):
+    """``ComponentMapMaker.on_solve``: record each solve's earlier seconds in ``calls``
+    (None: solved by this run) and, with ``log``, a line per outer step."""
+    def on_solve(sol, earlier):
+        calls.append(earlier)
+        if log is not None:
             beta = (f"β_d = {sol.beta_d:.5f}: " if sol.beta_d is not None
                     and np.ndim(sol.beta_d) == 0 else "")
-            self.log(f"  outer step {len(self.calls)}: {beta}χ² per sample "
-                     f"{sol.chi2_per_sample:.6g}, {sol.pcg.niter} PCG iterations"
-                     + (" (done earlier)" if self.calls[-1] is not None else ""))
-        return sol
+            log(f"  outer step {len(calls)}: {beta}χ² per sample {sol.chi2_per_sample:.6g}, "
+                f"{sol.pcg.niter} PCG iterations" + (" (done earlier)" if earlier is not None
+                                                      else ""))
+    return on_solve
 
 
 def _system(cfg, data, comps) -> tuple:
@@ -416,9 +384,10 @@ def make_cmm(cfg, source=None, out=None, force: bool = False, progress: bool = T
             "the simulation's)")
     acqs, tods, sigmas, invns, pixels = _system(cfg, data, comps)
     _check_determined(len(comps), pixels.size, tods)    # before the folder is touched
-    mm = _ResumableMapMaker(acqs, tods, sigmas, invns, components=comps, T_d=cfg.sky.T_d,
-                            pixels=pixels, tol=c.tol, maxiter=c.maxiter,
-                            log=log if progress else None)
+    mm = ComponentMapMaker(acqs, tods, sigmas, invns, components=comps, T_d=cfg.sky.T_d,
+                           pixels=pixels, tol=c.tol, maxiter=c.maxiter)
+    calls = []
+    mm.on_solve = _step_log(calls, log if progress else None)
     out = folders.output_folder(prep.out, "CMM folder (--cmmout)")
     with folders.claim(out, command, log=log):
         # the outer steps of an earlier fit go with --force; the product stays until the
@@ -440,7 +409,7 @@ def make_cmm(cfg, source=None, out=None, force: bool = False, progress: bool = T
         if known:
             truth = np.where(unknown, true_components(cfg, comps), 0.0)
         step_seconds = [t if t is not None else s.seconds
-                        for s, t in zip(fit.history, _per_step(mm.calls, fit.history))]
+                        for s, t in zip(fit.history, _per_step(calls, fit.history))]
         sol = fit.solution
         result = CMMResult(
             comps, sol.maps, None if c.mixing == "blind" else fit.beta_d, fit.converged,
@@ -472,7 +441,7 @@ def _figures(result: CMMResult, cfg, out: Path) -> list:
                   for c in result.components]
         written.append(plot_maps(out / "components.png", result.truth, result.maps, center,
                                  titles=titles, mask=result.seenpix))
-    scalar = [s for s in result.history if np.ndim(s.beta_d) == 0]
+    scalar = [s for s in result.history if s.beta_d is not None and np.ndim(s.beta_d) == 0]
     if scalar and len(scalar) == len(result.history):
         beta_fit = None if result.beta_d is None or np.ndim(result.beta_d) else result.beta_d
         written.append(plot_beta_history(out / "beta_history.png",

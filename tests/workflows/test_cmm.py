@@ -206,3 +206,35 @@ def test_the_beta_file_holds_one_value_or_a_map(tmp_path):
     np.testing.assert_array_equal(back[5:], beta[5:])
     for name in ("one.fits", "map.fits"):
         assert provenance.read_product(tmp_path / name) == product
+
+
+@pytest.mark.parametrize("mode", ["beta-map", "blind"])
+def test_beta_map_and_blind_fits_write_their_files(world, tmp_path, capsys, mode):
+    """``cmm.nside_beta = 2`` (a β_d map) and ``cmm.mixing = "blind"`` on the tiny
+    simulation: the same files; β_d a map (null where no unknown lies) or absent (the
+    fitted W in ``mixing``)."""
+    folder = tmp_path / "sim"
+    shutil.copytree(world / "bare", folder)
+    sets = ["cmm.nside_beta=2"] if mode == "beta-map" else ['cmm.mixing="blind"']
+    argv = ["cmm", "--out", str(folder)] + CMM
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    meta = json.loads((folder / "cmm" / "cmm.json").read_text())
+    assert meta["outer_iterations"] == len(meta["history"]) >= 2
+    d = load_cmm(folder / "cmm")
+    assert d.components.shape == (2, 3, 12 * 16 ** 2) and np.all(np.isfinite(d.components))
+    lo, hi = cmm.BETA_RANGE
+    if mode == "beta-map":
+        beta = np.array([np.nan if b is None else b for b in meta["beta_d"]])
+        assert beta.shape == (48,) and np.isfinite(beta).sum() >= 1
+        assert np.all((beta[np.isfinite(beta)] >= lo) & (beta[np.isfinite(beta)] <= hi))
+        np.testing.assert_array_equal(d.beta_d, beta)         # beta.fits: the same map
+        assert meta["mixing"] is None
+    else:
+        assert meta["beta_d"] is None and d.beta_d is None
+        for band in ("150", "220"):
+            W = np.array(meta["mixing"][band])
+            assert W.shape == (2, 2) and np.all(W[:, 0] == 1) and np.all(W[:, 1] > 0)
+    assert "outer steps" in out, out
