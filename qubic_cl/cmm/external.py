@@ -4,7 +4,7 @@ As in frequency map-making (:mod:`qubic_cl.mapmaking.external`), each external c
 is a map m_f (3, npix) [µK_CMB] of the sky at the channel's frequency ν_f, acquired by
 the identity (no beam in the operator, no bandpass), with weights w_f = 1/σ_f² per pixel
 and Stokes parameter [µK⁻²], zero inside the QUBIC patch. Its model is the components
-mixed at ν_f, m_f(p) = Σ_c a_f[c](p) s_c(p) + n_f, a_f the mixing row at ν_f (CMB 1,
+mixed at ν_f, m_f(p) = Σ_c a_{f,c}(p) s_c(p) + n_f, a_f the mixing row at ν_f (CMB 1,
 dust the MBB at the β_d of the pixel, or a free element in the blind fit). Its part of
 the system, on the unknowns' pixels,
 

@@ -7,7 +7,7 @@ with θ steps at fixed s). With many parameters the 1-d bracket of the constant 
 way to L-BFGS-B (scipy) with the exact gradient of the profile (variable projection: at
 the solution s*(θ) of the normal equations ∂χ²/∂s = 0, so dχ²/dθ = ∂χ²/∂θ at fixed s*),
 
-    ∂χ²/∂W[j, c](p) = −2 Σ_i s_c,i(p) y_j,i(p),  y = H_subᵀ N⁻¹ (d − H_θ s)
+    ∂χ²/∂W_p[j, c] = −2 Σ_i s_c,i(p) y_j,i(p),  y = H_subᵀ N⁻¹ (d − H_θ s)
 
 (``ComponentMapMaker.residual_maps``): one H_sub forward and transpose per trial on top of
 its PCG. Every trial θ is one PCG, warm-started from the solution of the trial before.

@@ -252,7 +252,7 @@ class ComponentMapMaker:
     def residual_maps(self, solution: ComponentSolution) -> list:
         """Per focal plane, y = H_subᵀ N⁻¹ (d − H s) (nsub, 3, npix) [µK⁻¹] at ``solution``
         (a :meth:`solve` or :meth:`solve_map` result, whose mixing the acquisitions hold):
-        the derivative of χ² in an entry of W is ∂χ²/∂W[j, c](p) = −2 Σ_i s_c,i(p)
+        the derivative of χ² in an entry of W is ∂χ²/∂W_p[j, c] = −2 Σ_i s_c,i(p)
         y_j,i(p), since H s = H_sub(E s). At a solution of the normal equations it is also
         the derivative of the profile χ²(W) (``cmm.fits``): s's own change contributes
         nothing to first order."""

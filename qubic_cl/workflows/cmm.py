@@ -9,11 +9,16 @@ mixing matrix W (the MBB at ``cmm.beta_start``, T_d = ``sky.T_d`` fixed), the TO
 simulated (no bandpass correction: the mixing matrix models the frequency dependence the
 correction removes), the white σ per detector of the simulation and N⁻¹ of the frequency
 map-making (``mapmaking.system.inverse_noise``: white, with 1/f when ``noise.fknee`` >
-0). QUBIC alone: the unknowns are every pixel some peak reaches (the convention of the
-``"none"`` estimator), the patch (``mapmaking.coverage_cut``) is where the residuals are
-measured. The fit: ``ComponentMapMaker.fit_beta`` for one β_d over the patch
-(``cmm.nside_beta = 0``), ``fit_beta_map`` for a β_d map, ``fit_blind`` for a blind
-mixing matrix.
+0). The unknowns are every pixel some peak reaches, and as in the frequency map-making's
+``generic`` estimator (``mapmaking.estimator``, the default) the Planck-like channel of
+each band (143 GHz beside 150, 217 beside 220) constrains them outside the patch
+(``mapmaking.coverage_cut``): the sky at the channel's frequency (+ its beam with
+``mapmaking.planck_beam``, + its noise with ``mapmaking.planck_noise``, seed
+``mapmaking.seed_planck``), weighted 1/σ² outside the patch and 0 inside
+(:mod:`qubic_cl.cmm.external`); with ``estimator = "none"``, QUBIC alone. The patch is
+also where the residuals are measured. The fit: ``ComponentMapMaker.fit_beta`` for one
+β_d over the patch (``cmm.nside_beta = 0``), ``fit_beta_map`` for a β_d map,
+``fit_blind`` for a blind mixing matrix.
 
 Every check runs before any work (:func:`cmm_plan` runs them alone, for ``--dry-run``):
 the ``[cmm]`` table against the sky it models (:func:`check_cmm`), the configuration
@@ -36,6 +41,7 @@ from ..cmm import (
     BETA_RANGE,
     COMPONENTS,
     ComponentMapMaker,
+    ExternalChannel,
     check_components,
     mixing_matrix,
     subfrequency_acquisition,
@@ -44,12 +50,13 @@ from ..config import CMM_BETA_RANGE, CMM_COMPONENTS, ConfigError
 from ..errors import UserError
 from ..instrument.bands import SubBands
 from ..instrument.instrument import QubicInstrument
+from ..instrument.planck import CHANNEL, planck_noise, planck_sigma, smooth_to_beam
 from ..mapmaking.system import inverse_noise
 from ..operators.acquisition import Acquisition
 from ..plots import plot_beta_history, plot_maps
 from ..scanning import patch_summary
 from ..simulation import load_simulation
-from ..sky.model import cmb_from_config, foreground_templates
+from ..sky.model import cmb_from_config, foreground_templates, sky_at
 from ..sky.seds import NU0_DUST
 from .cmm_files import CHECKPOINT, PRODUCT_FILES, OuterSteps, write_cmm
 from .products import Product, ProductExistsError
@@ -62,7 +69,10 @@ __all__ = ["CMMResult", "check_cmm", "cmm_plan", "make_cmm", "true_components"]
 #: iterations at the true β_d, against 0.90 in float64)
 SOLVE_DTYPE = np.float64
 #: the mapmaking keys component map-making uses (the rest of [mapmaking] is the FMM's)
-MAPMAKING_KEYS = ("nsub_out", "rule_out", "coverage_cut")
+MAPMAKING_KEYS = ("nsub_out", "rule_out", "coverage_cut", "estimator", "planck_noise",
+                  "planck_beam", "seed_planck")
+#: the estimators (``mapmaking.estimator``) component map-making follows
+ESTIMATORS = ("generic", "none")
 #: the advice of a sky key that differs from the simulation's (every sky key must be its
 #: value: the truth of the residuals and the checks of :func:`check_cmm` come from it)
 _HINT = ("component map-making compares its maps with the sky of the configuration: give "
@@ -182,6 +192,10 @@ def check_cmm(cfg) -> None:
         raise CMMError("sky.smoothing: component map-making models peaks without a beam; "
                        "the simulated sub-maps were smoothed at each sub-frequency's "
                        "resolution: simulate with sky.smoothing = false")
+    if cfg.mapmaking.estimator not in ESTIMATORS:
+        raise ConfigError(f"mapmaking.estimator: component map-making follows "
+                          f"{' or '.join(map(repr, ESTIMATORS))} (Planck-like data outside "
+                          f"the patch, or QUBIC alone), not {cfg.mapmaking.estimator!r}")
     missing = [name for name, there in (("dust", True), ("cmb", sky.cmb))
                if there and name not in c.components]
     if missing:
@@ -296,7 +310,10 @@ def cmm_plan(cfg, source=None, out=None, force: bool = False, log=print) -> dict
     log(f"qubic-cl cmm: components {', '.join(comps)} ({how}), bands {cfg.bands.bands} GHz "
         f"x {nsub} sub-frequencies, {cfg.instrument.ndet} detectors/band x "
         f"{prep.data.pointing.nsamp} samples, nside {cfg.nside}: {len(comps) * 3 * pixels.size}"
-        f" unknowns ({pixels.size} pixels reached), solved in float64")
+        f" unknowns ({pixels.size} pixels reached), solved in float64; "
+        + ("QUBIC alone" if cfg.mapmaking.estimator == "none" else
+           "Planck-like maps (" + ", ".join(f"{CHANNEL[int(b)]} GHz" for b in cfg.bands.bands)
+           + ") outside the patch"))
     log(f"fit: β_d from {c.beta_start} (first step {c.beta_step}, stop at |Δβ| < "
         f"{c.beta_tol}), at most {c.max_outer} outer steps of one PCG each (tol {c.tol:g}, "
         f"at most {c.maxiter} iterations)")
@@ -320,6 +337,33 @@ def _step_log(calls: list, log):
                 f"{sol.pcg.niter} PCG iterations" + (" (done earlier)" if earlier is not None
                                                       else ""))
     return on_solve
+
+
+def _patch(cfg, acqs) -> np.ndarray:
+    """(npix,) bool: the patch, coverage of the first band > ``mapmaking.coverage_cut`` of
+    its maximum (the frequency map-making's)."""
+    cov = acqs[0].coverage()
+    return cov > cfg.mapmaking.coverage_cut * cov.max()
+
+
+def external_channels(cfg, seenpix) -> list | None:
+    """The Planck-like channels of the ``generic`` estimator (module docstring), None with
+    ``mapmaking.estimator = "none"``."""
+    m = cfg.mapmaking
+    if m.estimator == "none":
+        return None
+    out = []
+    for band in cfg.bands.bands:
+        ch = CHANNEL[int(band)]
+        maps = sky_at(cfg, [ch * 1e9])[0]
+        if m.planck_beam:
+            maps = smooth_to_beam(maps, ch)
+        if m.planck_noise:
+            maps = maps + planck_noise(ch, cfg.nside, m.seed_planck)
+        weight = np.where(seenpix[None, :], 0.0,
+                          1.0 / planck_sigma(ch, cfg.nside)[:, None] ** 2)
+        out.append(ExternalChannel(ch * 1e9, maps, weight, f"Planck {ch} GHz"))
+    return out
 
 
 def _system(cfg, data, comps) -> tuple:
@@ -385,7 +429,8 @@ def make_cmm(cfg, source=None, out=None, force: bool = False, progress: bool = T
     acqs, tods, sigmas, invns, pixels = _system(cfg, data, comps)
     _check_determined(len(comps), pixels.size, tods)    # before the folder is touched
     mm = ComponentMapMaker(acqs, tods, sigmas, invns, components=comps, T_d=cfg.sky.T_d,
-                           pixels=pixels, tol=c.tol, maxiter=c.maxiter)
+                           pixels=pixels, tol=c.tol, maxiter=c.maxiter,
+                           external=external_channels(cfg, _patch(cfg, acqs)))
     calls = []
     mm.on_solve = _step_log(calls, log if progress else None)
     out = folders.output_folder(prep.out, "CMM folder (--cmmout)")
@@ -401,7 +446,7 @@ def make_cmm(cfg, source=None, out=None, force: bool = False, progress: bool = T
         seconds = time.perf_counter() - t0
         coverage = acqs[0].coverage()             # as the frequency map-making's patch
         coverage = coverage / coverage.max()
-        seenpix = coverage > cfg.mapmaking.coverage_cut
+        seenpix = _patch(cfg, acqs)
         unknown = mm.pixels.mask()
         known = prep.data.true_maps is not None and any(
             provenance.recorded_config(a) is not None for a in data.attrs.values())

@@ -105,11 +105,13 @@ def test_an_interrupted_fit_resumes_to_the_same_result(world, tmp_path, capsys):
 
 def test_noiseless_data_give_the_sky_beta(tmp_path, capsys):
     """Without noise the data are the model's at the sky's β_d = 1.54 (the same sub-bands,
-    one MBB, no beam), so the profile's minimum is the sky's β_d: from 1.40 the fit stops
-    within its tolerance of it (1e-3 here; the test asks 0.01)."""
+    one MBB, no beam; the Planck-like maps outside the patch without their noise), so the
+    profile's minimum is the sky's β_d: from 1.40 the fit stops within its tolerance of it
+    (1e-3 here; the test asks 0.01)."""
     out = tmp_path / "sim"
     sets = TINY + [
         "--set", "noise.enabled=false", "--set", 'precision="float64"',
+        "--set", "mapmaking.planck_noise=false",
         "--set", "cmm.beta_start=1.4", "--set", "cmm.tol=1e-8"]
     assert main(["simulate", "--out", str(out)] + sets) == 0
     assert main(["cmm", "--out", str(out)] + sets) == 0
