@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config import CMM_BETA_RANGE, CMM_COMPONENTS
 from ..sky.seds import NU0_DUST, T_D, dust_sed
 
 __all__ = ["BETA_RANGE", "COMPONENTS", "check_beta", "check_components", "mixing_matrix"]
 
-#: the component names :func:`mixing_matrix` knows, in no particular order
-COMPONENTS = ("cmb", "dust")
+#: the component names :func:`mixing_matrix` knows, in no particular order (the
+#: configuration's ``cmm.components`` are checked against the same tuple)
+COMPONENTS = CMM_COMPONENTS
 #: physical range of a dust spectral index accepted by the CMM solver (Planck measures
-#: β_d ≈ 1.5-1.6 with a sky dispersion of ~0.1; outside [0.5, 3] the fit has gone wrong)
-BETA_RANGE = (0.5, 3.0)
+#: β_d ≈ 1.5-1.6 with a sky dispersion of ~0.1; outside [0.5, 3] the fit has gone wrong;
+#: the range of ``cmm.beta_start`` too)
+BETA_RANGE = CMM_BETA_RANGE
 
 
 def check_components(components) -> tuple:

@@ -38,7 +38,6 @@ import numpy as np
 
 from .. import folders, parallel, provenance
 from ..cmm import (
-    BETA_RANGE,
     COMPONENTS,
     ComponentMapMaker,
     ExternalChannel,
@@ -46,7 +45,7 @@ from ..cmm import (
     mixing_matrix,
     subfrequency_acquisition,
 )
-from ..config import CMM_BETA_RANGE, CMM_COMPONENTS, ConfigError
+from ..config import ConfigError
 from ..errors import UserError
 from ..instrument.bands import SubBands
 from ..instrument.instrument import QubicInstrument
@@ -174,8 +173,6 @@ def check_cmm(cfg) -> None:
     model has neither), and the components must include each component the sky has
     (``"cmb"`` with ``sky.cmb``, ``"dust"``); a CMB component on a sky without CMB is
     allowed (it is fitted to 0). Also under MPI: CMM runs in one process."""
-    if (CMM_COMPONENTS, CMM_BETA_RANGE) != (COMPONENTS, BETA_RANGE):   # pragma: no cover
-        raise RuntimeError("config.CMM_COMPONENTS / CMM_BETA_RANGE differ from qubic_cl.cmm's")
     sky, c = cfg.sky, cfg.cmm
     if parallel.current().size > 1:
         raise CMMError("qubic-cl cmm runs in one process (the component solver has no "

@@ -186,11 +186,11 @@ def test_a_cmm_of_another_simulation_is_refused(world, tmp_path, capsys):
     assert snapshot(other) == before
 
 
-def test_the_table_uses_the_names_and_range_of_the_library():
-    assert config.CMM_COMPONENTS == cmm.COMPONENTS
-    assert config.CMM_BETA_RANGE == cmm.BETA_RANGE
-    assert config.BOUNDS["cmm.beta_start"].lo == cmm.BETA_RANGE[0]
-    assert SimulationConfig().cmm.components == ["cmb", "dust"]
+def test_the_table_uses_the_range_of_the_library():
+    """cmm.beta_start's bounds are the solver's physical range, both ends."""
+    b = config.BOUNDS["cmm.beta_start"]
+    assert (b.lo, b.hi) == cmm.BETA_RANGE
+    assert set(SimulationConfig().cmm.components) <= set(cmm.COMPONENTS)
 
 
 def test_the_beta_file_holds_one_value_or_a_map(tmp_path):
