@@ -5,13 +5,41 @@
  * pointings the projections are bound by the latency of these accesses. */
 
 /* Gather I, Q, U of VW pixels from a (npix, 4) map (`pix` in units of 4 reals).
- * AVX-512: three hardware gathers (1.3× the whole forward in float32, 1.2× in float64),
- * when the element offsets 4·pix fit their 32-bit lanes (`gather_ok`, from the host's
- * sizes); otherwise, and without AVX-512: float32, 16 vector loads then shuffles (8%
- * faster on PoCL/AVX-512 than going through private arrays, which costs store-forwarding
- * stalls); float64, through private arrays (faster there). The values are the same
- * bits either way. */
-#ifdef QCL_DOUBLE
+ * x86 (QCL_X86): three hardware gathers (AVX-512: 1.3× the whole forward in float32,
+ * 1.2× in float64), when the element offsets 4·pix fit their 32-bit lanes (`gather_ok`,
+ * from the host's sizes); otherwise: float32 at 16 or 8 lanes, vector loads then
+ * shuffles (8% faster on PoCL/AVX-512 than going through private arrays, which costs
+ * store-forwarding stalls); float64 and other widths, through private arrays; one
+ * sample (VW = 1, the GPU path), one 4-wide load. The values are the same bits either
+ * way. */
+#define QCL_G4(l, m, pix) const real4 g##l = vload4((pix).s##l, (m));
+#if VW == 1
+#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                              \
+    {                                                                         \
+        const real4 v_ = vload4((pix), (m));                                  \
+        I = v_.x; Q = v_.y; U = v_.z;                                         \
+    }
+#elif !defined(QCL_DOUBLE) && VW == 16
+#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
+    {                                                                                    \
+        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix) QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)  \
+        QCL_G4(8, m, pix) QCL_G4(9, m, pix) QCL_G4(a, m, pix) QCL_G4(b, m, pix) QCL_G4(c, m, pix) QCL_G4(d, m, pix) QCL_G4(e, m, pix) QCL_G4(f, m, pix)  \
+        I = (realv)(g0.x, g1.x, g2.x, g3.x, g4.x, g5.x, g6.x, g7.x,                      \
+                    g8.x, g9.x, ga.x, gb.x, gc.x, gd.x, ge.x, gf.x);                     \
+        Q = (realv)(g0.y, g1.y, g2.y, g3.y, g4.y, g5.y, g6.y, g7.y,                      \
+                    g8.y, g9.y, ga.y, gb.y, gc.y, gd.y, ge.y, gf.y);                     \
+        U = (realv)(g0.z, g1.z, g2.z, g3.z, g4.z, g5.z, g6.z, g7.z,                      \
+                    g8.z, g9.z, ga.z, gb.z, gc.z, gd.z, ge.z, gf.z);                     \
+    }
+#elif !defined(QCL_DOUBLE) && VW == 8
+#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
+    {                                                                                    \
+        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix) QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)  \
+        I = (realv)(g0.x, g1.x, g2.x, g3.x, g4.x, g5.x, g6.x, g7.x);                     \
+        Q = (realv)(g0.y, g1.y, g2.y, g3.y, g4.y, g5.y, g6.y, g7.y);                     \
+        U = (realv)(g0.z, g1.z, g2.z, g3.z, g4.z, g5.z, g6.z, g7.z);                     \
+    }
+#else
 #define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                              \
     {                                                                         \
         int pa_[VW];                                                          \
@@ -23,31 +51,22 @@
         }                                                                     \
         I = vloadv(0, i_); Q = vloadv(0, q_); U = vloadv(0, u_);              \
     }
-#else
-#define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
-    {                                                                                    \
-        const real4 g0 = vload4(pix.s0, m), g1 = vload4(pix.s1, m);                      \
-        const real4 g2 = vload4(pix.s2, m), g3 = vload4(pix.s3, m);                      \
-        const real4 g4 = vload4(pix.s4, m), g5 = vload4(pix.s5, m);                      \
-        const real4 g6 = vload4(pix.s6, m), g7 = vload4(pix.s7, m);                      \
-        const real4 g8 = vload4(pix.s8, m), g9 = vload4(pix.s9, m);                      \
-        const real4 ga = vload4(pix.sa, m), gb = vload4(pix.sb, m);                      \
-        const real4 gc = vload4(pix.sc, m), gd = vload4(pix.sd, m);                      \
-        const real4 ge = vload4(pix.se, m), gf = vload4(pix.sf, m);                      \
-        I = (realv)(g0.x, g1.x, g2.x, g3.x, g4.x, g5.x, g6.x, g7.x,                      \
-                    g8.x, g9.x, ga.x, gb.x, gc.x, gd.x, ge.x, gf.x);                     \
-        Q = (realv)(g0.y, g1.y, g2.y, g3.y, g4.y, g5.y, g6.y, g7.y,                      \
-                    g8.y, g9.y, ga.y, gb.y, gc.y, gd.y, ge.y, gf.y);                     \
-        U = (realv)(g0.z, g1.z, g2.z, g3.z, g4.z, g5.z, g6.z, g7.z,                      \
-                    g8.z, g9.z, ga.z, gb.z, gc.z, gd.z, ge.z, gf.z);                     \
-    }
 #endif
 
 #ifdef QCL_X86
-#ifdef QCL_DOUBLE
+#if QCL_X86 == 512 && defined(QCL_DOUBLE)
 #define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv8df((realv)0, (m), (i4), (uchar)0xff, 8)
-#else
+#elif QCL_X86 == 512
 #define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv16sf((realv)0, (m), (i4), (ushort)0xffff, 4)
+#elif defined(QCL_DOUBLE)
+#define QCL_GATHER1(m, i4) \
+    __builtin_ia32_gatherd_pd256((realv)0, (m), (i4), as_double4((long4)-1), 8)
+#elif VW == 8
+#define QCL_GATHER1(m, i4) \
+    __builtin_ia32_gatherd_ps256((realv)0, (m), (i4), as_float8((int8)-1), 4)
+#else
+#define QCL_GATHER1(m, i4) \
+    __builtin_ia32_gatherd_ps((realv)0, (m), (i4), as_float4((int4)-1), 4)
 #endif
 #define QCL_GATHER_IQU(m, pix, I, Q, U, gather_ok)                            \
     if (gather_ok) {                                                          \
@@ -89,9 +108,16 @@ inline void qcl_atomic_add(volatile __global acc_t *p, const acc_t v)
 #ifdef QCL_ACC_DOUBLE
 typedef double8 acc8_t;
 #define convert_acc8 convert_double8
+#define QCL_ACC_NAME double
 #else
 typedef float8 acc8_t;
 #define convert_acc8 convert_float8
+#define QCL_ACC_NAME float
+#endif
+#if VW > 1
+/* the accumulator type with VW lanes */
+typedef QCL_CAT(QCL_ACC_NAME, VW) accv_t;
+#define convert_accv QCL_CAT(QCL_CAT(convert_, QCL_ACC_NAME), VW)
 #endif
 
 /* m[(pix - pix0)·kc + c] += (wt, wq, wu, 0) for the VW lanes in order (acc4_t entries),
@@ -106,11 +132,20 @@ typedef float8 acc8_t;
         __global acc_t *mp_ = m + 4 * ((size_t)ka_[(O) + 0x##L] * kc + c);          \
         vstore4(vload4(0, mp_) + (acc4_t)((I8).s##L, (Q8).s##L, (U8).s##L, 0), 0, mp_); \
     }
+#define QCL_ACC2(O, I8, Q8, U8) QCL_ACC1(0, O, I8, Q8, U8) QCL_ACC1(1, O, I8, Q8, U8)
+#define QCL_ACC4(O, I8, Q8, U8)                                                     \
+    QCL_ACC2(O, I8, Q8, U8) QCL_ACC1(2, O, I8, Q8, U8) QCL_ACC1(3, O, I8, Q8, U8)
 #define QCL_ACC8(O, I8, Q8, U8)                                                     \
-    QCL_ACC1(0, O, I8, Q8, U8) QCL_ACC1(1, O, I8, Q8, U8)                          \
-    QCL_ACC1(2, O, I8, Q8, U8) QCL_ACC1(3, O, I8, Q8, U8)                          \
+    QCL_ACC4(O, I8, Q8, U8)                                                         \
     QCL_ACC1(4, O, I8, Q8, U8) QCL_ACC1(5, O, I8, Q8, U8)                          \
     QCL_ACC1(6, O, I8, Q8, U8) QCL_ACC1(7, O, I8, Q8, U8)
+#define QCL_ACC16(O, I8, Q8, U8)                                                    \
+    QCL_ACC8(O, I8, Q8, U8)                                                         \
+    QCL_ACC1(8, O, I8, Q8, U8) QCL_ACC1(9, O, I8, Q8, U8)                          \
+    QCL_ACC1(a, O, I8, Q8, U8) QCL_ACC1(b, O, I8, Q8, U8)                          \
+    QCL_ACC1(c, O, I8, Q8, U8) QCL_ACC1(d, O, I8, Q8, U8)                          \
+    QCL_ACC1(e, O, I8, Q8, U8) QCL_ACC1(f, O, I8, Q8, U8)
+#define QCL_ACCV QCL_CAT(QCL_ACC, VW)
 
 QCL_INLINE void qcl_scatter_iqu(__global acc_t *restrict m, const int kc, const int c,
                                 const intv pix, const int pix0, const int npix_acc,
@@ -118,21 +153,31 @@ QCL_INLINE void qcl_scatter_iqu(__global acc_t *restrict m, const int kc, const 
                                 const int atomic)
 {
     const intv k = pix - pix0;
+#if VW == 1
+    if (!atomic && k >= 0 && k < npix_acc) {
+        __global acc_t *mp = m + 4 * ((size_t)k * kc + c);
+        vstore4(vload4(0, mp) + (acc4_t)(wt, wq, wu, 0), 0, mp);
+        return;
+    }
+#else
     if (!atomic && !qcl_any((k < 0) | (k >= npix_acc))) {
         __attribute__((aligned(4 * VW))) volatile int ka_[VW];
         *((volatile intv *)ka_) = k;
-#ifdef QCL_DOUBLE
-        QCL_ACC8(0, wt, wq, wu)
-#else
+#if VW == 16 && !defined(QCL_DOUBLE) && defined(QCL_ACC_DOUBLE)
+        /* float32 into double accumulators: two halves of 8 lanes */
         const acc8_t i0 = convert_acc8(wt.lo), q0 = convert_acc8(wq.lo),
                      u0 = convert_acc8(wu.lo);
         const acc8_t i1 = convert_acc8(wt.hi), q1 = convert_acc8(wq.hi),
                      u1 = convert_acc8(wu.hi);
         QCL_ACC8(0, i0, q0, u0)
         QCL_ACC8(8, i1, q1, u1)
+#else
+        const accv_t i0 = convert_accv(wt), q0 = convert_accv(wq), u0 = convert_accv(wu);
+        QCL_ACCV(0, i0, q0, u0)
 #endif
         return;
     }
+#endif
     int pa[VW];
     real iv[VW], qv[VW], uv[VW];
     vstorev(pix, 0, pa);

@@ -25,9 +25,9 @@ QCL_INLINE realv qcl_atan2_quarter(const realv y, const realv x)
     p = QCL_MAD(p, u, -0.21218448f);
     p = QCL_MAD(p, u, 0.63661935f);
     p *= t;
-    p = select(p, 1.0f - p, ay > ax);
-    p = select(p, 2.0f - p, x < 0.0f);
-    return select(p, -p, y < 0.0f);
+    p = QCL_SELECT(p, 1.0f - p, ay > ax);
+    p = QCL_SELECT(p, 2.0f - p, x < 0.0f);
+    return QCL_SELECT(p, -p, y < 0.0f);
 #endif
 }
 
@@ -43,9 +43,9 @@ QCL_INLINE intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const re
     const realv za = fabs(nz);
     /* tt = fmodulo(phi / (pi/2), 4) in [0, 4); safe_atan2: phi = 0 when x = y = 0 */
     realv tt = qcl_atan2_quarter(y, x);
-    tt = select(tt, (realv)0, (x == (real)0) & (y == (real)0));
-    tt = select(tt, tt + (real)4, tt < (real)0);
-    tt = select(tt, (realv)0, tt >= (real)4);
+    tt = QCL_SELECT(tt, (realv)0, (x == (real)0) & (y == (real)0));
+    tt = QCL_SELECT(tt, tt + (real)4, tt < (real)0);
+    tt = QCL_SELECT(tt, (realv)0, tt >= (real)4);
 
     const int nl4 = 4 * nside;
     const real rn = (real)nside;
@@ -70,16 +70,16 @@ QCL_INLINE intv qcl_vec2pix_ring_scaled(const int nside, const realv x, const re
         realv tmp = rn * sqrt((real)3 * ((real)1 - za));
         if (qcl_any(IMASK(za > (real)0.99))) {
             const realv sth = sqrt(x * x + y * y) * xl;
-            tmp = select(tmp, rn * sth / sqrt(((real)1 + za) / (real)3), za > (real)0.99);
+            tmp = QCL_SELECT(tmp, rn * sth / sqrt(((real)1 + za) / (real)3), za > (real)0.99);
         }
         const intv jp2 = convert_intv_rtz(tp * tmp);
         const intv jm2 = convert_intv_rtz(((real)1 - tp) * tmp);
         const intv ir2 = jp2 + jm2 + 1;
         intv ip2 = convert_intv_rtz(tt * convert_realv(ir2));
-        ip2 = select(ip2, ip2 - 4 * ir2, ip2 >= 4 * ir2);
+        ip2 = QCL_SELECT(ip2, ip2 - 4 * ir2, ip2 >= 4 * ir2);
         const intv pix_n = 2 * ir2 * (ir2 - 1) + ip2;
         const intv pix_s = npix - 2 * ir2 * (ir2 + 1) + ip2;
-        pix = select(select(pix_s, pix_n, IMASK(nz > (real)0)), pix, eq);
+        pix = QCL_SELECT(QCL_SELECT(pix_s, pix_n, IMASK(nz > (real)0)), pix, eq);
     }
     return pix;
 }

@@ -7,7 +7,8 @@
  * y does not. ncorr = 0 is the white (diagonal) case. x and y are (ndet, nsamp_pad),
  * nsamp_pad a multiple of VW; x is never read in its padding. One work-item per
  * (detector, VW consecutive samples): vector loads in the interior, a scalar loop near
- * the edges.
+ * the edges; a sample's sum is the same at every width (a block near an edge computes
+ * its interior samples as the vector lanes do).
  * Batched form (invn_band_toeplitz_batch): x and y are (k, ndet, nsamp_pad), row
  * r = c·ndet + d of column c uses detector d's coefficients; one work-item per (row, VW
  * samples), each computing exactly what invn_band_toeplitz computes for that row. */
@@ -25,7 +26,12 @@ inline void qcl_invn_block(const __global real *xd, __global real *yd,
     for (int l = 0; l < VW; l++) {
         const int t = t0 + l;
         real acc = 0;
-        if (t < nsamp) {
+        if (t < nsamp && t >= ncorr && t + ncorr < nsamp) {
+            /* a sample with its whole band inside the TOD: the arithmetic of the vector
+             * lanes above, so that y does not depend on the vector width */
+            acc = c[0] * xd[t];
+            for (int j = 1; j <= ncorr; j++) acc += c[j] * (xd[t - j] + xd[t + j]);
+        } else if (t < nsamp) {
             acc = c[0] * xd[t];
             for (int j = 1; j <= ncorr; j++) {
                 if (t - j >= 0) acc += c[j] * xd[t - j];

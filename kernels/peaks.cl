@@ -176,8 +176,8 @@ QCL_INLINE qcl_dresp qcl_respond_dir(const realv r00, const realv r01, const rea
     const realv A = QCL_MAD(r12, pk.phy, r02 * pk.phx);
     const realv B = QCL_MAD(r22, pk.thz, QCL_MAD(r12, pk.thy, r02 * pk.thx));
     const realv n2 = QCL_MAD(B, B, A * A);
-    const realv inv = select((realv)0, (real)1 / n2, n2 > (real)0);
-    r.c2 = select((realv)1, QCL_MAD(B, B, -(A * A)) * inv, n2 > (real)0);
+    const realv inv = QCL_SELECT((realv)0, (real)1 / n2, n2 > (real)0);
+    r.c2 = QCL_SELECT((realv)1, QCL_MAD(B, B, -(A * A)) * inv, n2 > (real)0);
     r.s2 = (real)2 * A * B * inv;
     return r;
 }

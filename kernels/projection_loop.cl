@@ -5,8 +5,13 @@
 /* Sample blocks evaluated together by the projections: QCL_IL independent vectors in one
  * basic block let the compiler interleave their long dependency chains (rotation, atan2,
  * pixel, gather); measured on PoCL/AVX-512, float32 forward, against one block at a
- * time: 2 blocks 1.2×, 4 blocks with the block loop unrolled 1.45× (8: no better). */
+ * time: 2 blocks 1.2×, 4 blocks with the block loop unrolled 1.45× (8: no better). A
+ * work-item of fewer blocks (the GPU path: one) takes them all at once. */
+#if QCL_NB >= 4
 #define QCL_IL 4
+#else
+#define QCL_IL QCL_NB
+#endif
 #if QCL_NB % QCL_IL
 #error "QCL_NB must be a multiple of QCL_IL"
 #endif

@@ -5,7 +5,19 @@ is created by ``pyopencl.create_some_context(interactive=False)`` (e.g.
 ``PYOPENCL_CTX=0:1``); otherwise the first GPU of any platform is used, else a CPU
 device, preferring PoCL. ``QUBIC_CL_DEVICE`` (a substring of the device or platform
 name) can also pick a device. Programs are built from ``kernels/*.cl`` with ``-D``
-options for the precision and cached per (device, options) in the process.
+options for the precision and the vector width, and cached per (device, options) in the
+process.
+
+The vector width (samples per OpenCL vector in the kernels) comes from the device, once
+per device and precision (:meth:`Device.width_choice`): on a GPU 1 (the GPU path: one
+sample per work-item, work-groups of the device's size); on a CPU the device's preferred
+width (``CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT`` / ``_DOUBLE``), capped by the registers
+of the instruction set the kernel compiler targets (found by building a probe kernel:
+AVX-512 512 bits, AVX / AVX2 256, SSE / NEON 128), so that a PoCL whose reported width
+exceeds its target's registers (an AVX2 target reports 16 floats) gets its native width.
+``QUBIC_CL_VECTOR_WIDTH`` overrides it: one of 1, 2, 4, 8, 16 for both precisions, or
+two, float32 then float64 (``16,8``). ``QUBIC_CL_KERNEL_PATH=gpu`` runs the GPU path on
+any device (tests on PoCL), ``cpu`` the vector path.
 """
 from __future__ import annotations
 
@@ -20,17 +32,27 @@ from importlib import resources
 
 import numpy as np
 
+from .config import ConfigError
 from .errors import UserError
 
 __all__ = ["Device", "get_device", "list_devices", "real_dtype", "NoOpenCLError",
-           "VECTOR_WIDTH", "VECTORS_PER_ITEM", "vector_width", "samples_per_item"]
+           "WidthError", "WIDTHS", "VECTORS_PER_ITEM", "MAX_SAMPLES_PER_ITEM",
+           "vector_width", "samples_per_item"]
 
-#: samples per OpenCL vector in the kernels, per precision (float16 / double8 lanes);
-#: passed to the kernels as -DQCL_VW
-VECTOR_WIDTH = {np.dtype(np.float32): 16, np.dtype(np.float64): 8}
-#: vectors of consecutive samples one work-item of the projection kernels handles;
-#: passed as -DQCL_NB
+#: the vector widths the kernels are built for (samples per OpenCL vector, -DQCL_VW);
+#: 1 is scalar code
+WIDTHS = (1, 2, 4, 8, 16)
+#: vectors of consecutive samples one work-item of the projection kernels handles on the
+#: vector (CPU) path, -DQCL_NB; the GPU path handles one sample per work-item
 VECTORS_PER_ITEM = 8
+#: the most samples a work-item handles at any width: TOD padded to a multiple of it fit
+#: every device (N⁻¹'s default padding)
+MAX_SAMPLES_PER_ITEM = max(WIDTHS) * VECTORS_PER_ITEM
+#: the environment variables of the width and of the kernel path
+WIDTH_ENV = "QUBIC_CL_VECTOR_WIDTH"
+PATH_ENV = "QUBIC_CL_KERNEL_PATH"
+#: the most work-items of a GPU-path work-group
+GPU_GROUP_MAX = 256
 
 #: the OpenCL sources, concatenated in this order into one program (a file uses what the
 #: files before it define): types, HEALPix, the peaks, the gathers and scatters, the loop
@@ -51,6 +73,53 @@ class NoOpenCLError(UserError, RuntimeError):
     """No usable OpenCL platform or device."""
 
 
+class WidthError(ConfigError):
+    """A bad QUBIC_CL_VECTOR_WIDTH or QUBIC_CL_KERNEL_PATH (the message names the
+    variable and the accepted values)."""
+
+
+def _env_widths():
+    """QUBIC_CL_VECTOR_WIDTH as {dtype: width}, or None when unset."""
+    raw = os.environ.get(WIDTH_ENV, "").strip()
+    if not raw:
+        return None
+    parts = [x.strip() for x in raw.split(",")]
+    ok = [x for x in parts if x.isdigit() and int(x) in WIDTHS]
+    if len(ok) != len(parts) or len(parts) not in (1, 2):
+        raise WidthError(f"{WIDTH_ENV}={raw!r}: expected one of {', '.join(map(str, WIDTHS))} "
+                         "(both precisions), or two of them, float32 then float64 "
+                         "(e.g. '16,8')")
+    w = [int(x) for x in parts]
+    return {np.dtype(np.float32): w[0], np.dtype(np.float64): w[-1]}
+
+
+def _env_path():
+    """QUBIC_CL_KERNEL_PATH: 'gpu', 'cpu', or None when unset."""
+    raw = os.environ.get(PATH_ENV, "").strip().lower()
+    if raw not in ("", "gpu", "cpu"):
+        raise WidthError(f"{PATH_ENV}={os.environ[PATH_ENV]!r}: expected 'gpu' (one sample "
+                         "per work-item) or 'cpu' (vectors of samples)")
+    return raw or None
+
+
+#: the probe of the kernel compiler's target: register bits of its widest vector unit
+_PROBE = """
+__kernel void qcl_target_bits(__global int *out)
+{
+#if defined(__AVX512F__)
+    out[0] = 512;
+#elif defined(__AVX__)
+    out[0] = 256;
+#elif defined(__SSE2__) || defined(__ARM_NEON) || defined(__ARM_NEON__) || defined(__ALTIVEC__)
+    out[0] = 128;
+#else
+    out[0] = 0;
+#endif
+}
+"""
+_TARGET_NAMES = {512: "AVX-512", 256: "AVX/AVX2", 128: "SSE/NEON"}
+
+
 def real_dtype(dtype) -> np.dtype:
     """Validate the precision switch: float32 or float64."""
     dt = np.dtype(dtype)
@@ -59,15 +128,17 @@ def real_dtype(dtype) -> np.dtype:
     return dt
 
 
-def vector_width(dtype) -> int:
-    """Samples per kernel vector for the precision ``dtype``."""
-    return VECTOR_WIDTH[real_dtype(dtype)]
+def vector_width(dtype, device=None) -> int:
+    """Samples per kernel vector for the precision ``dtype`` on ``device`` (default: the
+    process-wide device)."""
+    return (device or get_device()).vector_width(dtype)
 
 
-def samples_per_item(dtype) -> int:
-    """Samples one projection work-item handles; TOD on the device are padded to a
-    multiple of it (the padding is zero and never read back)."""
-    return vector_width(dtype) * VECTORS_PER_ITEM
+def samples_per_item(dtype, device=None) -> int:
+    """Samples one projection work-item handles on ``device`` (default: the process-wide
+    device); TOD on the device are padded to a multiple of it (the padding is zero and
+    never read back)."""
+    return (device or get_device()).samples_per_item(dtype)
 
 
 def _cl():
@@ -126,11 +197,17 @@ def _choose_device():
 
 @dataclass
 class Device:
-    """An OpenCL context + in-order queue on one device, and its program cache."""
+    """An OpenCL context + in-order queue on one device, and its program cache.
+
+    ``widths`` ({dtype: width}) and ``gpu_path`` fix the vector width and the kernel
+    path; by default (None) they come from ``QUBIC_CL_VECTOR_WIDTH``,
+    ``QUBIC_CL_KERNEL_PATH`` and the device (see the module docstring)."""
 
     context: object
     queue: object
     _programs: dict = field(default_factory=dict, repr=False)
+    widths: dict | None = None
+    gpu_path: bool | None = None
     #: wall time [s] per category ("kernels", "transfers") of the timed device calls,
     #: accumulated while ``profiling`` is on (benchmarks); off by default
     profiling: bool = False
@@ -151,9 +228,120 @@ class Device:
             self.queue.finish()
             self.timings[category] += time.perf_counter() - t
 
+    def __post_init__(self):
+        if self.gpu_path is None:
+            path = _env_path()
+            self.gpu_path = self.is_gpu if path is None else path == "gpu"
+        if self.widths is not None:
+            self.widths = {real_dtype(k): int(v) for k, v in self.widths.items()}
+            bad = [v for v in self.widths.values() if v not in WIDTHS]
+            if bad:
+                raise ValueError(f"widths: must be in {WIDTHS} (got {bad[0]})")
+        self._choices = {}
+
     @property
     def device(self):
         return self.context.devices[0]
+
+    def width_choice(self, dtype) -> tuple:
+        """(width, why) of the kernels' vectors for the precision ``dtype``, e.g.
+        ``(8, "device preferred 16, capped by the AVX/AVX2 target's 256-bit registers")``;
+        chosen once per device and precision."""
+        dt = real_dtype(dtype)
+        got = self._choices.get(dt)
+        if got is None:
+            got = self._choices[dt] = self._choose_width(dt)
+        return got
+
+    def _choose_width(self, dt) -> tuple:
+        if self.widths is not None and dt in self.widths:
+            return self.widths[dt], "set by the caller"
+        env = _env_widths()
+        if env is not None:
+            return env[dt], f"{WIDTH_ENV}"
+        if self.gpu_path:
+            return 1, ("GPU path: one sample per work-item" if self.is_gpu else
+                       f"GPU path ({PATH_ENV}=gpu): one sample per work-item")
+        d = self.device
+        pref = int(d.preferred_vector_width_double if dt == np.float64
+                   else d.preferred_vector_width_float)
+        width = max([w for w in WIDTHS if w <= pref] or [1])
+        why = f"device preferred {pref}" if pref else "device has no preferred width"
+        bits = self.target_bits()
+        if bits:
+            native = bits // (8 * dt.itemsize)
+            if width > native:
+                width = max(w for w in WIDTHS if w <= native)
+                why += f", capped by the {_TARGET_NAMES[bits]} target's {bits}-bit registers"
+        return width, why
+
+    def target_bits(self) -> int:
+        """Register bits of the widest vector unit the kernel compiler targets (512, 256,
+        128; 0 when unknown, e.g. on a GPU), from a probe kernel built once per device."""
+        bits = getattr(self, "_target_bits", None)
+        if bits is None:
+            bits = 0
+            if self.device.type & _cl().device_type.CPU:
+                cl = _cl()
+                try:
+                    prg = cl.Program(self.context, _PROBE).build()
+                    out = np.zeros(1, np.int32)
+                    buf = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
+                    prg.qcl_target_bits(self.queue, (1,), (1,), buf)
+                    cl.enqueue_copy(self.queue, out, buf)
+                    bits = int(out[0])
+                except cl.Error:          # pragma: no cover - a device that cannot probe
+                    bits = 0
+            self._target_bits = bits
+        return bits
+
+    def vector_width(self, dtype) -> int:
+        """Samples per kernel vector for the precision ``dtype`` (-DQCL_VW)."""
+        return self.width_choice(dtype)[0]
+
+    @property
+    def vectors_per_item(self) -> int:
+        """Vectors one projection work-item handles (-DQCL_NB): 1 on the GPU path."""
+        return 1 if self.gpu_path else VECTORS_PER_ITEM
+
+    def samples_per_item(self, dtype) -> int:
+        """Samples one projection work-item handles; device TOD are padded to a multiple
+        of it (the padding is zero and never read back)."""
+        return self.vector_width(dtype) * self.vectors_per_item
+
+    def describe_width(self, dtype) -> str:
+        """E.g. "vector width 16 (device preferred 16)"."""
+        w, why = self.width_choice(dtype)
+        return f"vector width {w} ({why})"
+
+    def describe_kernels(self) -> str:
+        """The kernel path and the widths of both precisions, in one line."""
+        path = ("GPU path (one sample per work-item)" if self.gpu_path
+                else "vector path")
+        parts = [f"float32 {self.describe_width(np.float32)}"]
+        if self.has_fp64:
+            parts.append(f"float64 {self.describe_width(np.float64)}")
+        return f"{path}; " + "; ".join(parts)
+
+    def launch(self, kernel, nitems: int):
+        """(global, local) sizes of a launch of ``nitems`` work-items: (nitems, None) on
+        the vector path (PoCL picks the work-group); on the GPU path work-groups of the
+        kernel's size on this device (at most GPU_GROUP_MAX, a multiple of its preferred
+        multiple) and the global size rounded up to them (the kernels return for
+        work-items past the last item)."""
+        nitems = max(int(nitems), 1)
+        if not self.gpu_path:
+            return (nitems,), None
+        cl = _cl()
+        d = self.device
+        size = min(GPU_GROUP_MAX, kernel.get_work_group_info(
+            cl.kernel_work_group_info.WORK_GROUP_SIZE, d))
+        mult = kernel.get_work_group_info(
+            cl.kernel_work_group_info.PREFERRED_WORK_GROUP_SIZE_MULTIPLE, d)
+        if mult and size >= mult:
+            size -= size % mult
+        size = max(1, size)
+        return (-(-nitems // size) * size,), (size,)
 
     @property
     def name(self) -> str:
@@ -185,7 +373,7 @@ class Device:
             opts.append("-DQCL_DOUBLE=1")
         if self.has_fp64:
             opts.append("-DQCL_ACC_DOUBLE=1")
-        opts += [f"-DQCL_VW={vector_width(dt)}", f"-DQCL_NB={VECTORS_PER_ITEM}"]
+        opts += [f"-DQCL_VW={self.vector_width(dt)}", f"-DQCL_NB={self.vectors_per_item}"]
         return tuple(opts)
 
     def acc_dtype(self, dtype) -> np.dtype:
@@ -200,8 +388,9 @@ class Device:
         if prg is None:
             cl = _cl()
             with warnings.catch_warnings():
-                # PoCL on an AVX2 CPU notes that the 16-wide vectors of the kernels change
-                # the ABI of its builtins (hundreds of lines, harmless): pyopencl's
+                # PoCL notes when vectors wider than the target's registers change the ABI
+                # of its builtins (hundreds of lines, harmless; e.g. an explicit
+                # QUBIC_CL_VECTOR_WIDTH=16 on an AVX2 CPU): pyopencl's
                 # "Non-empty compiler output" warning (two lines on stderr) is shown only
                 # when the user asks for that output with PYOPENCL_COMPILER_OUTPUT
                 if not os.environ.get("PYOPENCL_COMPILER_OUTPUT"):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import constants as C
-from ..device import get_device, real_dtype, samples_per_item
+from ..device import get_device, real_dtype
 from ..instrument import beams
 from ..instrument.bands import SubBands
 from ..instrument.bolometer import rtau_weight
@@ -130,8 +130,9 @@ class Acquisition(AcquisitionBatch, Operator):
         self.shapein = (3, self.npix) if self.nmap == 1 else (self.nmap, 3, self.npix)
         self.shapeout = (self.ndet, self.nsamp)
         self.device = device if device is not None else get_device()
-        #: samples one projection work-item handles; the device TOD are padded to it
-        self.samples_per_item = samples_per_item(self.dtype)
+        #: samples one projection work-item handles (the device's vector width × vectors
+        #: per work-item); the device TOD are padded to it
+        self.samples_per_item = self.device.samples_per_item(self.dtype)
         self.nsamp_pad = -(-self.nsamp // self.samples_per_item) * self.samples_per_item
         #: dtype of the Hᵀ map accumulators (float64 when the device has it)
         self.acc_dtype = self.device.acc_dtype(self.dtype)
@@ -336,7 +337,7 @@ class Acquisition(AcquisitionBatch, Operator):
             tod_dev = dev.empty((self.ndet, self.nsamp_pad), self.dtype)
         k = self._kernel("project_forward")
         with dev.timed("kernels"):
-            k(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data, tod_dev.data)
+            k(dev.queue, *dev.launch(k, self.nitems), *self._args(), maps_dev.data, tod_dev.data)
             self._rtau("rtau_forward", tod_dev, tod_dev, self.ndet)
         return tod_dev
 
@@ -376,7 +377,7 @@ class Acquisition(AcquisitionBatch, Operator):
         if self.transpose_mode == "atomic":
             out.fill(0)
             k = self._kernel("project_transpose_atomic")
-            k(dev.queue, (self.nitems,), None,
+            k(dev.queue, *dev.launch(k, self.nitems),
               *self._args(), tod_dev.data, out.data, *window)
             return out
         nq = self.npartials()

@@ -87,11 +87,11 @@ class AcquisitionBatch:
         with dev.timed("kernels"):
             if k == 1:
                 kern = self._kernel("project_forward")
-                kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
+                kern(dev.queue, *dev.launch(kern, self.nitems), *self._args(), maps_dev.data,
                      tod_dev.data)
             elif not self.repeated:
                 kern = self._kernel("project_forward_batch")
-                kern(dev.queue, (self.nitems,), None, *self._args(), maps_dev.data,
+                kern(dev.queue, *dev.launch(kern, self.nitems), *self._args(), maps_dev.data,
                      tod_dev.data, np.int32(k))
             else:
                 kern = self._kernel("project_forward_batch")
@@ -154,7 +154,7 @@ class AcquisitionBatch:
             out = dev.zeros((self.nmap, self.npix_acc, k, 4), self.acc_dtype)
             kern = self._kernel("project_transpose_atomic_batch")
             if not self.repeated:
-                kern(dev.queue, (self.nitems,), None, *self._args(), tod_dev.data,
+                kern(dev.queue, *dev.launch(kern, self.nitems), *self._args(), tod_dev.data,
                      np.int32(k), out.data, *window)
                 return out
             kl = self.local_columns()

@@ -22,15 +22,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device import VECTOR_WIDTH, get_device, real_dtype, samples_per_item, vector_width
+from ..device import MAX_SAMPLES_PER_ITEM, get_device, real_dtype
 from ..instrument.nep import DETECTOR_NEP
 from ..noise import check_int, check_one_over_f, noise_sigma, psd_shape
 from .core import Operator
 
 __all__ = ["InvN", "invntt_coefficients", "PAD"]
 
-#: default padding quantum of device TOD: the acquisition's, for either precision
-PAD = max(samples_per_item(dt) for dt in VECTOR_WIDTH)
+#: default padding quantum of device TOD: a multiple of the acquisition's at every vector
+#: width and precision
+PAD = MAX_SAMPLES_PER_ITEM
 
 
 def invntt_coefficients(sigma, nsamp, period, fknee=0.0, fslope=1.0, ncorr=10) -> np.ndarray:
@@ -61,8 +62,8 @@ class InvN(Operator):
     nsamp : number of samples. period : sampling period τ_s [s].
     fknee [Hz], fslope, ncorr : 1/f model and band half-width (see the module docstring).
     nsamp_pad : length of the device TOD rows, >= nsamp and a multiple of the kernel
-        vector width (16 samples in float32, 8 in float64); default nsamp rounded up to
-        a multiple of 128 (:data:`PAD`).
+        vector width (``device.vector_width(dtype)``); default nsamp rounded up to a
+        multiple of 128 (:data:`PAD`, a multiple of every width's).
     dtype : float32 (default) or float64, of the kernel and the arrays.
     """
 
@@ -74,7 +75,9 @@ class InvN(Operator):
         self.ncorr = self.coefficients.shape[1] - 1
         self.nsamp = int(nsamp)
         self.period, self.fknee, self.fslope = float(period), float(fknee), float(fslope)
-        self.vector_width = vector_width(self.dtype)
+        self.device = device if device is not None else get_device()
+        #: samples per kernel vector (the device's width for this precision)
+        self.vector_width = self.device.vector_width(self.dtype)
         if nsamp_pad is None:
             nsamp_pad = -(-self.nsamp // PAD) * PAD
         nsamp_pad = check_int(nsamp_pad, "nsamp_pad")
@@ -83,7 +86,6 @@ class InvN(Operator):
                              f"{self.vector_width} for {self.dtype} (got {nsamp_pad})")
         self.nsamp_pad = nsamp_pad
         self.shapein = self.shapeout = (self.ndet, self.nsamp)
-        self.device = device if device is not None else get_device()
         # coefficients sent as 2^e_d × (order-1 mantissas): 1/σ² [W⁻²] overflows float32
         expo = np.frexp(self.coefficients[:, 0])[1]
         self._coef = self.device.to_device(np.ldexp(self.coefficients, -expo[:, None]),
