@@ -13,19 +13,34 @@ processes applying H and Hᵀ at 10 000 and 100 000 samples, minus the TOD itsel
 
     .venv/bin/python benchmarks/operator.py            # full tables (several minutes on 2 cores)
     .venv/bin/python benchmarks/operator.py --quick    # 1 000 samples only
+
+With ``--widths`` the script prints instead one table of the kernels' vector widths, all
+rows measured in this run: H and Hᵀ at each width (``QUBIC_CL_VECTOR_WIDTH``: the same
+lanes in both precisions) for 992 detectors × {1 000, 10 000} samples, fraction 0.99,
+nsub {1, 4}, float32 and float64, random pointing, against the CSR baseline measured
+first; with ``--avx2-target`` the same rows again in a child process whose PoCL compiles
+for an AVX2 CPU on this machine (``POCL_LLVM_CPU_NAME=haswell POCL_KERNELLIB_NAME=avx2``,
+its own kernel cache), the proxy of the AVX2 machines; ``--json`` writes the rows with
+the CPU (``_util.machine``):
+
+    .venv/bin/python benchmarks/operator.py --widths 4 8 16 --avx2-target \
+        --json benchmarks/results/operator_widths.json
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
-from _util import peak_rss
+from _util import machine, peak_rss
 
 from qubic_cl import Pointing, QubicInstrument, get_device, polychromatic_acquisition, sub_bands
+from qubic_cl.device import Device
 from qubic_cl.operators.acquisition import Acquisition
 from qubic_cl.operators.reference import reference_matrix
 from qubic_cl.scanning import repeat_pointing, sweeping_pointing
@@ -46,13 +61,14 @@ def pointing(strategy, nsamp):
     raise ValueError(strategy)
 
 
-def operator(nsamp, fraction, nsub, dtype, strategy="random", grouping=True):
+def operator(nsamp, fraction, nsub, dtype, strategy="random", grouping=True, device=None):
     inst = QubicInstrument(150, kmax=8, fraction=fraction)
     p = pointing(strategy, nsamp)
     if nsub == 1:
-        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype, grouping=grouping)
+        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype, grouping=grouping,
+                           device=device)
     return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype,
-                                     grouping=grouping)
+                                     grouping=grouping, device=device)
 
 
 def csr_baseline(nsamp, interleaved):
@@ -84,13 +100,112 @@ def memory_child(nsamp):
     print(json.dumps(dict(nsamp=nsamp, rss=rss, tod=tod_bytes)))
 
 
+#: the PoCL settings of the AVX2 target (a Haswell: AVX2 + FMA) on an x86 machine
+AVX2_TARGET = {"POCL_LLVM_CPU_NAME": "haswell", "POCL_KERNELLIB_NAME": "avx2"}
+
+
+def width_rows(widths, nsamps, target):
+    """H, Hᵀ rates [evaluations/s] at each vector width (both precisions), printed as
+    they come (``WIDTH_HEAD``) and returned as dicts."""
+    base = get_device()
+    rows = []
+    for w in widths:
+        dev = Device(base.context, base.queue, widths={np.float32: w, np.float64: w},
+                     gpu_path=False)
+        for nsamp in nsamps:
+            for nsub in (1, 4):
+                for dtype in (np.float32, np.float64):
+                    H = operator(nsamp, 0.99, nsub, dtype, device=dev)
+                    f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
+                    rows.append(dict(target=target, width=w, precision=np.dtype(dtype).name,
+                                     nsamp=nsamp, nsub=nsub, fraction=0.99,
+                                     evaluations=int(H.nevaluations), H=f, HT=t))
+                    yield rows[-1]
+                    del H
+
+
+WIDTH_HEAD = (f"{'target':>16} {'width':>5} {'dtype':>7} {'nsamp':>6} {'nsub':>4} "
+              f"{'H M/s':>7} {'HT M/s':>7} {'H/CSR':>6} {'HT/CSR':>6}")
+
+
+def width_line(r, csr):
+    return (f"{r['target']:>16} {r['width']:>5} {r['precision']:>7} {r['nsamp']:>6} "
+            f"{r['nsub']:>4} {r['H'] / 1e6:>7.0f} {r['HT'] / 1e6:>7.0f} "
+            f"{r['H'] / csr[0]:>6.2f} {r['HT'] / csr[1]:>6.2f}")
+
+
+def widths_child(args):
+    """The rows of ``width_rows`` as JSON lines on stdout (the AVX2-target process)."""
+    for r in width_rows(args.widths, args.nsamps, args.target_name):
+        print(json.dumps(r), flush=True)
+
+
+def widths_main(args):
+    dev = get_device()
+    cpu = machine()
+    print(f"machine: {cpu}")
+    print(f"device: {dev.name} ({dev.compute_units} compute units); "
+          f"{dev.describe_kernels()}")
+    csr = (0.0, 0.0)
+    for interleaved in (False, True):
+        H0, f, t, _, _ = csr_baseline(1000, interleaved)
+        csr = (max(csr[0], f), max(csr[1], t))
+        del H0
+    print(f"CSR baseline (992 det x 1000 samples, fraction 0.99, nsub 1, float32, one "
+          f"thread, the faster layout): H {csr[0] / 1e6:.0f} M/s, H^T {csr[1] / 1e6:.0f} M/s\n")
+    print(WIDTH_HEAD)
+    print("-" * len(WIDTH_HEAD))
+    native = f"native ({dev.target_bits()}-bit)" if dev.target_bits() else "native"
+    rows = []
+    for r in width_rows(args.widths, args.nsamps, native):
+        rows.append(r)
+        print(width_line(r, csr), flush=True)
+    if args.avx2_target:
+        env = dict(os.environ, **AVX2_TARGET,
+                   POCL_CACHE_DIR=str(Path.home() / ".cache" / "pocl" / "qubic_cl-avx2"))
+        cmd = [sys.executable, __file__, "--widths-child", "--target-name", "AVX2 (haswell)",
+               "--widths", *map(str, args.widths), "--nsamps", *map(str, args.nsamps)]
+        with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as p:
+            for line in p.stdout:
+                r = json.loads(line)
+                rows.append(r)
+                print(width_line(r, csr), flush=True)
+        if p.returncode:
+            raise SystemExit(f"the AVX2-target process failed ({p.returncode})")
+    if args.json:
+        out = {"benchmark": "benchmarks/operator.py",
+               "command": ".venv/bin/python benchmarks/operator.py " + " ".join(sys.argv[1:]),
+               "machine": cpu, "device": dev.name,
+               "config": {"ndet": 992, "nside": NSIDE, "kmax": 8, "band_GHz": 150,
+                          "pointing": "random", "fraction": 0.99},
+               "unit": "million peak evaluations per second (detector x sample x "
+                       "sub-frequency x kept peak)",
+               "csr": {"H": round(csr[0] / 1e6), "HT": round(csr[1] / 1e6)},
+               "rows": [dict(r, H=round(r["H"] / 1e6), HT=round(r["HT"] / 1e6),
+                             H_csr=round(r["H"] / csr[0], 2), HT_csr=round(r["HT"] / csr[1], 2))
+                        for r in rows]}
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+        print(f"\nwrote {args.json}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--widths", type=int, nargs="+",
+                    help="the vector-width table at these widths (1 2 4 8 16)")
+    ap.add_argument("--avx2-target", action="store_true",
+                    help="with --widths: the same rows with PoCL compiling for an AVX2 CPU")
+    ap.add_argument("--json", help="with --widths: write the rows to this file")
     ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--widths-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--target-name", help=argparse.SUPPRESS)
+    ap.add_argument("--nsamps", type=int, nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         return memory_child(args.memory_child)
+    if args.widths:
+        args.nsamps = args.nsamps or ([1000] if args.quick else [1000, 10000])
+        return widths_child(args) if args.widths_child else widths_main(args)
     dev = get_device()
     print(f"device: {dev.name} ({dev.compute_units} compute units)")
     print("H^T mode: deterministic (partial maps per compute unit, ordered reduction)\n")

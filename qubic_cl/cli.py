@@ -126,14 +126,18 @@ def _print_written(paths, sizes: bool = False):
 @_user_errors
 def _devices(args):
     devs = list_devices()
-    chosen = get_device().device
+    dev = get_device()
+    chosen = dev.device
     for ip, idv, p, d in devs:
         mark = "*" if d == chosen else " "
         print(f"{mark} [{ip}:{idv}] {p.name.strip()}: {d.name.strip()} "
               f"({d.max_compute_units} CU, {d.global_mem_size / 2**30:.1f} GiB, "
               f"fp64 {'yes' if 'cl_khr_fp64' in d.extensions else 'no'})")
+        if d == chosen:
+            print(f"    kernels: {dev.describe_kernels()}")
     print("* = the device qubic_cl uses (set PYOPENCL_CTX='<platform>:<device>' or "
-          "QUBIC_CL_DEVICE='<name substring>' to choose another)")
+          "QUBIC_CL_DEVICE='<name substring>' to choose another; QUBIC_CL_VECTOR_WIDTH "
+          "sets the kernels' vector width)")
     return 0
 
 

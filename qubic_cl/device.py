@@ -437,6 +437,7 @@ def get_device() -> Device:
     """The process-wide Device (created on first use)."""
     global _DEVICE
     if _DEVICE is None:
+        _env_widths(), _env_path()     # a bad setting is refused before OpenCL opens
         from .parallel import world
         world()                  # under MPI: PoCL's one thread per rank, before OpenCL opens
         cl = _cl()

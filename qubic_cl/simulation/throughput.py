@@ -31,7 +31,8 @@ def measure_rate(cfg, evaluations: float = 1.5e7, repeat: int = 3) -> dict:
     peak evaluations (at least 99). Each is applied once to build and warm up, then
     ``repeat`` times; the best time counts. Returns {"H", "HT"} [evaluations/s],
     "evaluations" (per application), "nsamp", "seconds" (wall time of the measure,
-    builds included) and "device".
+    builds included), "device" and "kernels" (the kernel path and vector width of the
+    configuration's precision, and why: ``Device.describe_width``).
     """
     t0 = time.perf_counter()
     cfg.validate()
@@ -48,7 +49,15 @@ def measure_rate(cfg, evaluations: float = 1.5e7, repeat: int = 3) -> dict:
     H = Acquisition(inst, p, cfg.nside, [sb.nu[j]], [sb.dnu[j]], dtype=cfg.precision)
     rate_h, rate_ht = operator_rates(H, repeat)
     return {"H": rate_h, "HT": rate_ht, "evaluations": int(H.nevaluations), "nsamp": n,
-            "seconds": time.perf_counter() - t0, "device": get_device().name}
+            "seconds": time.perf_counter() - t0, "device": get_device().name,
+            "kernels": _kernels(cfg.precision)}
+
+
+def _kernels(dtype) -> str:
+    """E.g. "vector path, vector width 16 (device preferred 16)"."""
+    dev = get_device()
+    path = "GPU path" if dev.gpu_path else "vector path"
+    return f"{path}, {dev.describe_width(dtype)}"
 
 
 def best_time(f, repeat: int = 3, warmup: bool = True) -> float:

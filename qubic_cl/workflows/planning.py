@@ -123,7 +123,8 @@ def monte_carlo_plan(cfg, nrecs, out, cases=(), extra=(), log=print) -> None:
             "slower here and the batch shown may be smaller than the one it solves")
     rate = measure_rate(cfg)
     log(f"H and Hᵀ timed now on {rate['device']}: {rate['H'] / 1e6:.0f} and "
-        f"{rate['HT'] / 1e6:.0f} M peak evaluations/s ({rate['seconds']:.1f} s)")
+        f"{rate['HT'] / 1e6:.0f} M peak evaluations/s ({rate['seconds']:.1f} s); "
+        f"{rate['kernels']}")
     for nrec in nrecs:
         c = copy.deepcopy(cfg)
         c.bands.nrec = nrec

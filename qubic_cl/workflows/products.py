@@ -83,6 +83,7 @@ def simulation_plan(cfg, measure: bool = False, reconstruction: bool = False,
             f"{rate['H'] / 1e6:.0f} M/s, Hᵀ {rate['HT'] / 1e6:.0f} M/s (nominal "
             f"{est['rate'] / 1e6:.0f} M/s): the simulation's H ~"
             f"{est['evaluations'] / rate['H']:.0f} s")
+        log(f"kernels: {rate['kernels']}")
     if reconstruction:
         rec_mem = sum(estimate_memory(cfg, est["nsamp"]).values())
         m = cfg.mapmaking
