@@ -262,9 +262,7 @@ class Device:
         if self.gpu_path:
             return 1, ("GPU path: one sample per work-item" if self.is_gpu else
                        f"GPU path ({PATH_ENV}=gpu): one sample per work-item")
-        d = self.device
-        pref = int(d.preferred_vector_width_double if dt == np.float64
-                   else d.preferred_vector_width_float)
+        pref = self.preferred_width(dt)
         width = max([w for w in WIDTHS if w <= pref] or [1])
         why = f"device preferred {pref}" if pref else "device has no preferred width"
         bits = self.target_bits()
@@ -274,6 +272,12 @@ class Device:
                 width = max(w for w in WIDTHS if w <= native)
                 why += f", capped by the {_TARGET_NAMES[bits]} target's {bits}-bit registers"
         return width, why
+
+    def preferred_width(self, dtype) -> int:
+        """The device's CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT / _DOUBLE for ``dtype``."""
+        d = self.device
+        return int(d.preferred_vector_width_double if real_dtype(dtype) == np.float64
+                   else d.preferred_vector_width_float)
 
     def target_bits(self) -> int:
         """Register bits of the widest vector unit the kernel compiler targets (512, 256,
