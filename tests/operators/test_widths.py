@@ -12,7 +12,7 @@ value), and each width stays bit-reproducible run to run."""
 import numpy as np
 import pytest
 
-from qubic_cl.device import (WIDTH_ENV, Device, WidthError, _env_widths, get_device)
+from qubic_cl.device import WIDTH_ENV, Device, WidthError, _env_widths, get_device
 from qubic_cl.instrument.bands import sub_bands
 from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.mapmaking.blocks import block_diagonal
