@@ -4,14 +4,68 @@
  * Requires nside a power of 2, 1 <= nside <= 8192 (int32 pixel indices). */
 #pragma OPENCL FP_CONTRACT OFF
 
-/* atan2(y, x) / (π/2), in [−2, 2]. In double precision the library atan2 (pixels
- * identical to healpy); in single precision a minimax odd polynomial of degree 15 on
- * the octant ratio (max error 1e-7 in these units, ~1 float32 ulp), about 30% faster
- * for the whole projection than PoCL's atan2, evaluated with fused multiply-adds. */
+/* atan2(y, x) / (π/2), in [−2, 2]. In double precision fdlibm's atan (a reduction to
+ * one of five intervals by its table of atan(0, 0.5, 1, 1.5, ∞), each in two parts, then
+ * its degree-11 polynomial in the square) on |y/x|, the reduced argument formed from
+ * |x|, |y| by one division, every interval evaluated and selected per lane (no branch),
+ * then the quadrant as fdlibm's atan2 does: within 2 ulp of glibc's atan2 (healpy's),
+ * the pixels those of healpy (tests/operators/test_healpix_kernel.py; 0 of 5.4e7
+ * directions differed at nside 1-8192), and 1.2-1.3× faster for the whole float64
+ * projection than PoCL's double atan2, which took ~55% of it. In single precision a
+ * minimax odd polynomial of degree 15 on the octant ratio (max error 1e-7 in these
+ * units, ~1 float32 ulp), about 30% faster for the whole projection than PoCL's atan2,
+ * evaluated with fused multiply-adds. */
 QCL_INLINE realv qcl_atan2_quarter(const realv y, const realv x)
 {
 #ifdef QCL_DOUBLE
-    return atan2(y, x) * (real)0.6366197723675813430755;
+    const realv ax = fabs(x), ay = fabs(y);
+    /* interval k of r = |y/x|: [0, 7/16), [7/16, 11/16), [11/16, 19/16), [19/16, 39/16),
+     * [39/16, ∞); the reduced argument t = num / den and atan(r) = atan(c_k) + atan(t) */
+    const realv y16 = (real)16 * ay;
+#define k1 (y16 >= (real)7 * ax)
+#define k2 (y16 >= (real)11 * ax)
+#define k3 (y16 >= (real)19 * ax)
+#define k4 (y16 >= (real)39 * ax)
+    realv num = ay, den = ax, hi = (realv)0, lo = (realv)0;
+    num = QCL_SELECT(num, (real)2 * ay - ax, k1);
+    den = QCL_SELECT(den, (real)2 * ax + ay, k1);
+    hi = QCL_SELECT(hi, (realv)4.63647609000806093515e-01, k1);
+    lo = QCL_SELECT(lo, (realv)2.26987774529616870924e-17, k1);
+    num = QCL_SELECT(num, ay - ax, k2);
+    den = QCL_SELECT(den, ay + ax, k2);
+    hi = QCL_SELECT(hi, (realv)7.85398163397448278999e-01, k2);
+    lo = QCL_SELECT(lo, (realv)3.06161699786838301793e-17, k2);
+    num = QCL_SELECT(num, ay - (real)1.5 * ax, k3);
+    den = QCL_SELECT(den, ax + (real)1.5 * ay, k3);
+    hi = QCL_SELECT(hi, (realv)9.82793723247329054082e-01, k3);
+    lo = QCL_SELECT(lo, (realv)1.39033110312309984516e-17, k3);
+    num = QCL_SELECT(num, -ax, k4);
+    den = QCL_SELECT(den, ay, k4);
+    hi = QCL_SELECT(hi, (realv)1.57079632679489655800e+00, k4);
+    lo = QCL_SELECT(lo, (realv)6.12323399573676603587e-17, k4);
+#undef k1
+#undef k2
+#undef k3
+#undef k4
+    const realv t = num / den;
+    const realv z = t * t, w = z * z;
+    const realv s1 = z * ((real)3.33333333333329318027e-01 +
+                     w * ((real)1.42857142725034663711e-01 +
+                     w * ((real)9.09088713343650656196e-02 +
+                     w * ((real)6.66107313738753120669e-02 +
+                     w * ((real)4.97687799461593236017e-02 +
+                     w * (real)1.62858201153657823623e-02)))));
+    const realv s2 = w * ((real)-1.99999999998764832476e-01 +
+                     w * ((real)-1.11111104054623557880e-01 +
+                     w * ((real)-7.69187620504482999495e-02 +
+                     w * ((real)-5.83357013379057348645e-02 +
+                     w * (real)-3.65315727442169155270e-02))));
+    realv a = hi - ((t * (s1 + s2) - lo) - t);
+    /* x < 0: π − a, with π in two parts; y < 0: −a */
+    a = QCL_SELECT(a, (real)3.1415926535897931160 - (a - (real)1.2246467991473531772e-16),
+                   x < (real)0);
+    a = QCL_SELECT(a, -a, y < (real)0);
+    return a * (real)0.6366197723675813430755;
 #else
     const realv ax = fabs(x), ay = fabs(y);
     const realv t = fmin(ax, ay) / fmax(ax, ay);

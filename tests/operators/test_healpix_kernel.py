@@ -10,7 +10,7 @@ NSIDES = [1, 2, 4, 8, 16, 64, 256, 1024, 4096, 8192]
 
 def kernel_vec2pix(nside, vec, dtype):
     dev = get_device()
-    vw = 16 if dtype == np.float32 else 8
+    vw = dev.vector_width(dtype)
     n = vec.shape[1]
     npad = -(-n // vw) * vw
     v = np.zeros((3, npad))
