@@ -13,6 +13,8 @@ at once) are in :mod:`qubic_cl.operators.acquisition_batch`.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .. import constants as C
@@ -28,7 +30,10 @@ from .core import Operator
 __all__ = ["Acquisition", "DualBandOperator", "polychromatic_acquisition",
            "dual_band_operator", "repeat_structure", "TRANSPOSE_MODES"]
 
-TRANSPOSE_MODES = ("deterministic", "atomic")
+TRANSPOSE_MODES = ("deterministic", "atomic", "auto")
+#: partial maps per compute unit of the deterministic Hᵀ on the GPU path (a work-item
+#: each: more keep more of a GPU busy, at one map window of memory each)
+GPU_PARTIALS_PER_CU = 4
 
 
 class Acquisition(AcquisitionBatch, Operator):
@@ -55,8 +60,11 @@ class Acquisition(AcquisitionBatch, Operator):
         Not with ``mixing``.
     dtype : float32 (default) or float64, used in the kernels and for the returned arrays.
     transpose : 'deterministic' (default: per-work-item partial maps reduced in a fixed
-        order, bit-identical run to run on a given device) or 'atomic' (compare-and-swap
-        additions, for GPUs, not bit-reproducible). Map sums are accumulated in float64
+        order, bit-identical run to run on a given device and vector width), 'atomic'
+        (compare-and-swap additions, not bit-reproducible) or 'auto' (the first Hᵀ times
+        one of each on its TOD and keeps the faster: ``transpose_mode`` then tells which,
+        ``transpose_timings`` the seconds; for GPUs, where one work-item per sample with
+        atomics usually beats a few partial maps). Map sums are accumulated in float64
         whenever the device supports it.
     grouping : exploit repeated directions (default True). When the rotations repeat
         with a period S (sample t = i + h·S is copy h of direction i, every copy with
@@ -97,6 +105,8 @@ class Acquisition(AcquisitionBatch, Operator):
         if transpose not in TRANSPOSE_MODES:
             raise ValueError(f"transpose: must be one of {TRANSPOSE_MODES} (got {transpose!r})")
         self.transpose_mode = transpose
+        #: {mode: seconds} of the 'auto' choice, once made
+        self.transpose_timings = {}
         nu = np.atleast_1d(np.asarray(nu, float))
         dnu = np.atleast_1d(np.asarray(dnu, float))
         if nu.ndim != 1 or nu.shape != dnu.shape or nu.size == 0:
@@ -369,7 +379,25 @@ class Acquisition(AcquisitionBatch, Operator):
         self._rtau("rtau_transpose", tod_dev, out, nrow)
         return out
 
+    def _measured_transpose(self, run):
+        """transpose 'auto': ``run()`` (an Hᵀ launch under ``transpose_mode``) timed once
+        in each mode, after an untimed first launch (builds), the faster kept as
+        ``transpose_mode``; its result returned."""
+        q, out = self.device.queue, {}
+        for mode in ("deterministic", "atomic"):
+            self.transpose_mode = mode
+            run()
+            q.finish()
+            t = time.perf_counter()
+            out[mode] = run()
+            q.finish()
+            self.transpose_timings[mode] = time.perf_counter() - t
+        self.transpose_mode = min(self.transpose_timings, key=self.transpose_timings.get)
+        return out[self.transpose_mode]
+
     def _transpose_launch(self, tod_dev):
+        if self.transpose_mode == "auto":
+            return self._measured_transpose(lambda: self._transpose_launch(tod_dev))
         dev = self.device
         n = self.nmap * self.npix_acc * 4
         out = dev.empty((self.nmap, self.npix_acc, 4), self.acc_dtype)
@@ -393,10 +421,11 @@ class Acquisition(AcquisitionBatch, Operator):
         return out
 
     def npartials(self) -> int:
-        """Number of partial maps of the deterministic H^T: one per compute unit, as many
-        as fit in a single allocation."""
+        """Number of partial maps of the deterministic H^T: one per compute unit (on the
+        GPU path GPU_PARTIALS_PER_CU per compute unit), as many as fit in a single
+        allocation."""
         per = self.nmap * self.npix_acc * 4 * self.acc_dtype.itemsize
-        nq = self.device.compute_units
+        nq = self.device.compute_units * (GPU_PARTIALS_PER_CU if self.device.gpu_path else 1)
         nq = max(1, min(nq, self.device.max_alloc // per))
         return int(min(nq, max(1, self.nitems)))
 

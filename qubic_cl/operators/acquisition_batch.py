@@ -143,6 +143,9 @@ class AcquisitionBatch:
                                                 max_partial_bytes)
 
     def _transpose_batch_launch(self, tod_dev, k, max_partial_bytes):
+        if self.transpose_mode == "auto":
+            return self._measured_transpose(
+                lambda: self._transpose_batch_launch(tod_dev, k, max_partial_bytes))
         dev = self.device
         if k == 1 and self.transpose_mode != "atomic":
             # one column: the single-RHS kernels (same sums and layout, faster there)

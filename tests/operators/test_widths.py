@@ -129,6 +129,22 @@ def test_gpu_path_adjoint_and_atomic(devices, dtype, rng):
     assert np.allclose(Ha.T(y), H.T(y), rtol=0, atol=1e-12 * np.abs(H.T(y)).max())
 
 
+def test_transpose_auto_keeps_the_faster(devices, rng):
+    """transpose 'auto' (the GPU path's switch): the first Hᵀ times both modes on its TOD
+    and keeps the faster; its maps are those of the mode kept."""
+    for k in ("gpu", "w16"):
+        H = _acqs({k: devices[k]}, np.float64, transpose="auto")[k]
+        y = rng.normal(size=H.shapeout)
+        maps = H.T(y)
+        assert H.transpose_mode in ("deterministic", "atomic")
+        assert set(H.transpose_timings) == {"deterministic", "atomic"}
+        assert _close(maps, H.T(y))
+        Y = rng.normal(size=(2,) + H.shapeout)
+        Hb = _acqs({k: devices[k]}, np.float64, transpose="auto")[k]
+        assert _close(Hb.apply_transpose_batch(Y), H.apply_transpose_batch(Y))
+        assert Hb.transpose_mode in ("deterministic", "atomic")
+
+
 def test_width_from_the_device(monkeypatch):
     base = get_device()
     monkeypatch.delenv(WIDTH_ENV, raising=False)
