@@ -61,14 +61,26 @@ def pointing(strategy, nsamp):
     raise ValueError(strategy)
 
 
+#: the Hᵀ mode of the operators (--transpose)
+TRANSPOSE = "deterministic"
+
+
 def operator(nsamp, fraction, nsub, dtype, strategy="random", grouping=True, device=None):
     inst = QubicInstrument(150, kmax=8, fraction=fraction)
     p = pointing(strategy, nsamp)
+    kw = dict(dtype=dtype, grouping=grouping, device=device, transpose=TRANSPOSE)
     if nsub == 1:
-        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], dtype=dtype, grouping=grouping,
-                           device=device)
-    return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), dtype=dtype,
-                                     grouping=grouping, device=device)
+        return Acquisition(inst, p, NSIDE, [150e9], [37.5e9], **kw)
+    return polychromatic_acquisition(inst, p, NSIDE, sub_bands(150, nsub), **kw)
+
+
+def mode_note(H) -> str:
+    """With --transpose auto: the mode the operator kept and the two timings."""
+    if TRANSPOSE != "auto":
+        return ""
+    t = H.transpose_timings
+    return (f"  kept {H.transpose_mode} (deterministic {t['deterministic'] * 1e3:.1f} ms, "
+            f"atomic {t['atomic'] * 1e3:.1f} ms)")
 
 
 def csr_baseline(nsamp, interleaved):
@@ -196,19 +208,30 @@ def main():
     ap.add_argument("--avx2-target", action="store_true",
                     help="with --widths: the same rows with PoCL compiling for an AVX2 CPU")
     ap.add_argument("--json", help="with --widths: write the rows to this file")
+    ap.add_argument("--transpose", default="deterministic",
+                    choices=("deterministic", "atomic", "auto"),
+                    help="the Hᵀ mode (auto: each operator times both on its first Hᵀ and "
+                         "keeps the faster)")
     ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--widths-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--target-name", help=argparse.SUPPRESS)
     ap.add_argument("--nsamps", type=int, nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    global TRANSPOSE
+    TRANSPOSE = args.transpose
     if args.memory_child:
         return memory_child(args.memory_child)
     if args.widths:
         args.nsamps = args.nsamps or ([1000] if args.quick else [1000, 10000])
         return widths_child(args) if args.widths_child else widths_main(args)
     dev = get_device()
-    print(f"device: {dev.name} ({dev.compute_units} compute units)")
-    print("H^T mode: deterministic (partial maps per compute unit, ordered reduction)\n")
+    print(f"machine: {machine()}")
+    print(f"device: {dev.name} ({dev.compute_units} compute units); {dev.describe_kernels()}")
+    print({"deterministic": "H^T mode: deterministic (partial maps per compute unit, ordered "
+                            "reduction)",
+           "atomic": "H^T mode: atomic (compare-and-swap additions)",
+           "auto": "H^T mode: auto (each operator keeps the faster of deterministic and "
+                   "atomic on its first H^T)"}[TRANSPOSE] + "\n")
     print("CSR baseline: NumPy twin's matrix, 992 det x 1000 samples, fraction 0.99, nsub 1, "
           "float32 values, int32 indices")
     best = (0.0, 0.0)
@@ -234,7 +257,7 @@ def main():
                     f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
                     print(f"{nsamp:>6} {fraction:>5} {nsub:>4} {np.dtype(dtype).name:>7} "
                           f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
-                          f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}", flush=True)
+                          f"{f / csr_f:>6.2f} {t / csr_t:>6.2f}{mode_note(H)}", flush=True)
                     del H
     print("\nby scanning strategy (fraction 0.99, nsub 1; repeat: repeat kernels, "
           "repeat-gen: grouping off; /rand: against random, same nsamp and dtype):")
@@ -255,7 +278,7 @@ def main():
                 print(f"{label:>10} {H.nsamp:>6} {np.dtype(dtype).name:>7} "
                       f"{H.nevaluations:>9.3g} {f / 1e6:>7.0f} {t / 1e6:>7.0f} "
                       f"{f / csr_f:>6.2f} {t / csr_t:>6.2f} "
-                      f"{f / rand[0]:>6.2f} {t / rand[1]:>7.2f}", flush=True)
+                      f"{f / rand[0]:>6.2f} {t / rand[1]:>7.2f}{mode_note(H)}", flush=True)
                 del H
     print("\nmemory (992 det, float32, fraction 0.99, nsub 1; peak RSS of a fresh process):")
     for nsamp in ((10000,) if args.quick else (10000, 100000)):

@@ -152,7 +152,7 @@ def test_chain_bit_identical(setup, dtype, rng):
     k = 3
     X, _ = columns(H, k, rng)
     tod = H.forward_device_batch(H.maps_to_device_batch(X), k)
-    assert np.any(tod.get()[..., H.nsamp:] != 0)
+    assert H.nsamp_pad == H.nsamp or np.any(tod.get()[..., H.nsamp:] != 0)
     ntod = N.apply_device_batch(tod, k)
     out = H.window_to_maps_batch(H.transpose_device_batch(ntod, k).get(), k)
     for c in range(k):
@@ -199,7 +199,8 @@ def test_padding_and_window(setup, dtype, rng):
     k = 2
     _, Y = columns(H, k, rng)
     tod = H.tod_to_device_batch(Y).get()
-    assert tod.shape == (k, H.ndet, H.nsamp_pad) and H.nsamp_pad > H.nsamp
+    # the padding follows the device's vector width (none on the GPU path)
+    assert tod.shape == (k, H.ndet, H.nsamp_pad) and H.nsamp_pad % H.samples_per_item == 0
     assert np.all(tod[..., H.nsamp:] == 0)
     assert np.array_equal(tod[..., :H.nsamp], Y.astype(dtype))
     window = np.ones((H.nmap, H.npix_acc, k, 4))
@@ -263,7 +264,8 @@ def test_bad_inputs(setup, rng):
     with pytest.raises(ValueError, match="^maps_dev:"):
         H.forward_device_batch(H.maps_to_device(X[0]), 1)     # single-RHS layout
     with pytest.raises(ValueError, match="^tod_dev:"):
-        H.forward_device_batch(maps, 2, tod_dev=dev.empty((2, H.ndet, H.nsamp), np.float32))
+        H.forward_device_batch(maps, 2, tod_dev=dev.empty((2, H.ndet, H.nsamp_pad + 1),
+                                                          np.float32))
     with pytest.raises(ValueError, match="^tod_dev:"):
         H.transpose_device_batch(tod, 1)
     with pytest.raises(ValueError, match="^tod_dev:"):

@@ -145,7 +145,10 @@ def test_bad_input(rng):
     with pytest.raises(ValueError, match="ncorr"):
         InvN(np.ones(2), 10, 1.0, fknee=1, ncorr=-1)
     with pytest.raises(ValueError, match="nsamp_pad"):
-        InvN(np.ones(2), 100, 1.0, nsamp_pad=120)
+        InvN(np.ones(2), 100, 1.0, nsamp_pad=99)
+    if get_device().vector_width(np.float32) > 1:     # rows a multiple of the width
+        with pytest.raises(ValueError, match="nsamp_pad"):
+            InvN(np.ones(2), 100, 1.0, nsamp_pad=101)
     with pytest.raises(ValueError, match="nsamp"):
         InvN(np.ones(2), 0, 1.0)
     op = InvN(np.ones(2), 10, 1.0)
