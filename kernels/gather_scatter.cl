@@ -12,6 +12,7 @@
  * store-forwarding stalls); float64 and other widths, through private arrays; one
  * sample (VW = 1, the GPU path), one 4-wide load. The values are the same bits either
  * way. */
+/* g<l> = the (I, Q, U, 0) of lane l's pixel */
 #define QCL_G4(l, m, pix) const real4 g##l = vload4((pix).s##l, (m));
 #if VW == 1
 #define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                              \
@@ -22,8 +23,10 @@
 #elif !defined(QCL_DOUBLE) && VW == 16
 #define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
     {                                                                                    \
-        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix) QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)  \
-        QCL_G4(8, m, pix) QCL_G4(9, m, pix) QCL_G4(a, m, pix) QCL_G4(b, m, pix) QCL_G4(c, m, pix) QCL_G4(d, m, pix) QCL_G4(e, m, pix) QCL_G4(f, m, pix)  \
+        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix)          \
+        QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)          \
+        QCL_G4(8, m, pix) QCL_G4(9, m, pix) QCL_G4(a, m, pix) QCL_G4(b, m, pix)          \
+        QCL_G4(c, m, pix) QCL_G4(d, m, pix) QCL_G4(e, m, pix) QCL_G4(f, m, pix)          \
         I = (realv)(g0.x, g1.x, g2.x, g3.x, g4.x, g5.x, g6.x, g7.x,                      \
                     g8.x, g9.x, ga.x, gb.x, gc.x, gd.x, ge.x, gf.x);                     \
         Q = (realv)(g0.y, g1.y, g2.y, g3.y, g4.y, g5.y, g6.y, g7.y,                      \
@@ -34,7 +37,8 @@
 #elif !defined(QCL_DOUBLE) && VW == 8
 #define QCL_GATHER_IQU_PORTABLE(m, pix, I, Q, U)                                         \
     {                                                                                    \
-        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix) QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)  \
+        QCL_G4(0, m, pix) QCL_G4(1, m, pix) QCL_G4(2, m, pix) QCL_G4(3, m, pix)          \
+        QCL_G4(4, m, pix) QCL_G4(5, m, pix) QCL_G4(6, m, pix) QCL_G4(7, m, pix)          \
         I = (realv)(g0.x, g1.x, g2.x, g3.x, g4.x, g5.x, g6.x, g7.x);                     \
         Q = (realv)(g0.y, g1.y, g2.y, g3.y, g4.y, g5.y, g6.y, g7.y);                     \
         U = (realv)(g0.z, g1.z, g2.z, g3.z, g4.z, g5.z, g6.z, g7.z);                     \
