@@ -237,7 +237,7 @@ class Device:
             bad = [v for v in self.widths.values() if v not in WIDTHS]
             if bad:
                 raise ValueError(f"widths: must be in {WIDTHS} (got {bad[0]})")
-        self._choices = {}
+        self._choices, self._group_sizes = {}, {}
 
     @property
     def device(self):
@@ -258,7 +258,7 @@ class Device:
             return self.widths[dt], "set by the caller"
         env = _env_widths()
         if env is not None:
-            return env[dt], f"{WIDTH_ENV}"
+            return env[dt], f"set by {WIDTH_ENV}={os.environ[WIDTH_ENV].strip()}"
         if self.gpu_path:
             return 1, ("GPU path: one sample per work-item" if self.is_gpu else
                        f"GPU path ({PATH_ENV}=gpu): one sample per work-item")
@@ -336,15 +336,17 @@ class Device:
         nitems = max(int(nitems), 1)
         if not self.gpu_path:
             return (nitems,), None
-        cl = _cl()
-        d = self.device
-        size = min(GPU_GROUP_MAX, kernel.get_work_group_info(
-            cl.kernel_work_group_info.WORK_GROUP_SIZE, d))
-        mult = kernel.get_work_group_info(
-            cl.kernel_work_group_info.PREFERRED_WORK_GROUP_SIZE_MULTIPLE, d)
-        if mult and size >= mult:
-            size -= size % mult
-        size = max(1, size)
+        size = self._group_sizes.get(id(kernel))
+        if size is None:
+            cl = _cl()
+            d = self.device
+            size = min(GPU_GROUP_MAX, kernel.get_work_group_info(
+                cl.kernel_work_group_info.WORK_GROUP_SIZE, d))
+            mult = kernel.get_work_group_info(
+                cl.kernel_work_group_info.PREFERRED_WORK_GROUP_SIZE_MULTIPLE, d)
+            if mult and size >= mult:
+                size -= size % mult
+            size = self._group_sizes[id(kernel)] = max(1, size)
         return (-(-nitems // size) * size,), (size,)
 
     @property

@@ -105,6 +105,26 @@ def operator() -> str:
     return "\n".join(out + ["", f"```\n{d['command']}\n```"])
 
 
+def operator_widths() -> str:
+    """The vector-width table of ``operator.py --widths``: the rows of the largest nsamp
+    (all rows are in the file)."""
+    d = _load(BENCH / "operator_widths.json")
+    nsamp = max(r["nsamp"] for r in d["rows"])
+    body = [[r["target"], r["width"], r["precision"], r["nsub"], r["H"], r["HT"],
+             f"{r['H_csr']:.2f}", f"{r['HT_csr']:.2f}"]
+            for r in d["rows"] if r["nsamp"] == nsamp]
+    c = d["config"]
+    out = [f"**{d['machine']}** ({d['device']}): {c['ndet']} detectors × {nsamp} samples, "
+           f"nside {c['nside']}, kmax {c['kmax']}, {c['band_GHz']} GHz, {c['pointing']} "
+           f"pointing, fraction {c['fraction']}; {d['unit']}; CSR: the stored scipy matrix "
+           f"in the same run, H {d['csr']['H']} and Hᵀ {d['csr']['HT']} M/s "
+           "(`benchmarks/results/operator_widths.json`, which also holds the 1 000-sample "
+           "rows)", ""]
+    out += _table(["compiled for", "width", "precision", "nsub", "H [M/s]", "Hᵀ [M/s]",
+                   "H / CSR", "Hᵀ / CSR"], body)
+    return "\n".join(out + ["", f"```\n{d['command']}\n```"])
+
+
 def mpi() -> str:
     d = _load(BENCH / "mpi.json")
     it = [[f"{r['ranks']} ({r['device']})", f"{r['simulation_s']} s", f"{r['setup_s']} s",
@@ -288,7 +308,8 @@ def configuration() -> str:
     return config_reference.markdown()
 
 
-TABLES = {"montecarlo": montecarlo, "operator": operator, "mpi": mpi,
+TABLES = {"montecarlo": montecarlo, "operator": operator, "operator-widths": operator_widths,
+          "mpi": mpi,
           "forecast-stages": forecast_stages, "block-cg": block_cg,
           "pcg-tolerance": pcg_tolerance, "preconditioners": preconditioners,
           "sigma-r": sigma_r, "config-reference": configuration,

@@ -169,7 +169,7 @@ def test_width_override(monkeypatch):
     base = get_device()
     monkeypatch.setenv(WIDTH_ENV, "8,4")
     d = Device(base.context, base.queue, gpu_path=False)
-    assert d.width_choice(np.float32) == (8, WIDTH_ENV)
+    assert d.width_choice(np.float32) == (8, f"set by {WIDTH_ENV}=8,4")
     assert d.vector_width(np.float64) == 4
     assert "-DQCL_VW=8" in d.options(np.float32)
     monkeypatch.setenv(WIDTH_ENV, "2")
