@@ -23,6 +23,7 @@ def test_devices(capsys):
     assert main(["devices"]) == 0
     out = capsys.readouterr().out
     assert "*" in out and "PYOPENCL_CTX" in out
+    assert "kernels:" in out and "vector width" in out        # the width and why
 
 
 def test_init_writes_default(tmp_path, capsys):
@@ -88,6 +89,7 @@ def test_dry_run_writes_nothing(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "estimate" in text and "peak evaluations" in text
     assert "measured now" in text and "Hᵀ" in text      # the kernels timed on this device
+    assert "kernels: " in text and "vector width" in text
     assert not out.exists()
 
 
