@@ -42,3 +42,13 @@ def test_no_platform_message(tmp_path):
              OCL_ICD_VENDORS=str(tmp_path), OPENCL_VENDOR_PATH=str(tmp_path))
     assert r.returncode == 2
     assert "no OpenCL platform" in r.stderr and "pocl-opencl-icd" in r.stderr
+
+
+def test_bad_vector_width_is_refused():
+    """A bad QUBIC_CL_VECTOR_WIDTH: one line naming the variable and the accepted values,
+    exit status 2, before OpenCL opens."""
+    r = _run("from qubic_cl.cli import main; raise SystemExit(main(['devices']))",
+             QUBIC_CL_VECTOR_WIDTH="12")
+    assert r.returncode == 2
+    assert "QUBIC_CL_VECTOR_WIDTH='12'" in r.stderr and "1, 2, 4, 8, 16" in r.stderr
+    assert "Traceback" not in r.stderr
