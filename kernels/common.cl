@@ -73,17 +73,13 @@ typedef float4 acc4_t;
  * their long dependency chains. */
 #define QCL_INLINE inline __attribute__((always_inline))
 
-/* x86 gather intrinsics in the projections when the kernels are compiled for an x86 CPU
- * that has them (PoCL) at this width: AVX-512, 16 floats or 8 doubles; AVX2, 8 or 4
- * floats, 4 doubles. -DQCL_NO_X86=1 forces the portable code (tested). */
-#if !defined(QCL_NO_X86)
-#if defined(__AVX512F__) && ((!defined(QCL_DOUBLE) && VW == 16) || \
-                             (defined(QCL_DOUBLE) && VW == 8))
-#define QCL_X86 512
-#elif defined(__AVX2__) && ((!defined(QCL_DOUBLE) && (VW == 8 || VW == 4)) || \
-                            (defined(QCL_DOUBLE) && VW == 4))
-#define QCL_X86 256
-#endif
+/* x86 (AVX-512) gather intrinsics in the projections when the kernels are compiled for
+ * an AVX-512 CPU (PoCL) at 16 floats or 8 doubles; -DQCL_NO_X86=1 forces the portable
+ * code (tested). AVX2's gathers (8 floats) were 10% slower than the portable loads on an
+ * AMD EPYC compiling for AVX2, and are not used. */
+#if defined(__AVX512F__) && !defined(QCL_NO_X86) && \
+    ((!defined(QCL_DOUBLE) && VW == 16) || (defined(QCL_DOUBLE) && VW == 8))
+#define QCL_X86 1
 #endif
 
 /* a·b + c on vectors: fused (one rounding) in float32, where it is faster; in float64

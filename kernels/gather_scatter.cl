@@ -5,8 +5,8 @@
  * pointings the projections are bound by the latency of these accesses. */
 
 /* Gather I, Q, U of VW pixels from a (npix, 4) map (`pix` in units of 4 reals).
- * x86 (QCL_X86): three hardware gathers (AVX-512: 1.3× the whole forward in float32,
- * 1.2× in float64), when the element offsets 4·pix fit their 32-bit lanes (`gather_ok`,
+ * AVX-512 (QCL_X86): three hardware gathers (1.3× the whole forward in float32, 1.2×
+ * in float64), when the element offsets 4·pix fit their 32-bit lanes (`gather_ok`,
  * from the host's sizes); otherwise: float32 at 16 or 8 lanes, vector loads then
  * shuffles (8% faster on PoCL/AVX-512 than going through private arrays, which costs
  * store-forwarding stalls); float64 and other widths, through private arrays; one
@@ -58,19 +58,10 @@
 #endif
 
 #ifdef QCL_X86
-#if QCL_X86 == 512 && defined(QCL_DOUBLE)
+#ifdef QCL_DOUBLE
 #define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv8df((realv)0, (m), (i4), (uchar)0xff, 8)
-#elif QCL_X86 == 512
-#define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv16sf((realv)0, (m), (i4), (ushort)0xffff, 4)
-#elif defined(QCL_DOUBLE)
-#define QCL_GATHER1(m, i4) \
-    __builtin_ia32_gatherd_pd256((realv)0, (m), (i4), as_double4((long4)-1), 8)
-#elif VW == 8
-#define QCL_GATHER1(m, i4) \
-    __builtin_ia32_gatherd_ps256((realv)0, (m), (i4), as_float8((int8)-1), 4)
 #else
-#define QCL_GATHER1(m, i4) \
-    __builtin_ia32_gatherd_ps((realv)0, (m), (i4), as_float4((int4)-1), 4)
+#define QCL_GATHER1(m, i4) __builtin_ia32_gathersiv16sf((realv)0, (m), (i4), (ushort)0xffff, 4)
 #endif
 #define QCL_GATHER_IQU(m, pix, I, Q, U, gather_ok)                            \
     if (gather_ok) {                                                          \

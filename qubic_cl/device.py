@@ -10,11 +10,12 @@ process.
 
 The vector width (samples per OpenCL vector in the kernels) comes from the device, once
 per device and precision (:meth:`Device.width_choice`): on a GPU 1 (the GPU path: one
-sample per work-item, work-groups of the device's size); on a CPU the device's preferred
-width (``CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT`` / ``_DOUBLE``), capped by the registers
-of the instruction set the kernel compiler targets (found by building a probe kernel:
-AVX-512 512 bits, AVX / AVX2 256, SSE / NEON 128), so that a PoCL whose reported width
-exceeds its target's registers (an AVX2 target reports 16 floats) gets its native width.
+sample per work-item, work-groups of the device's size); on a CPU two registers of the
+instruction set its kernel compiler targets per vector, at most 512 bits (the target
+found by building a probe kernel: AVX-512 512-bit registers, AVX / AVX2 256, SSE / NEON
+128): AVX-512 and AVX2 16 floats / 8 doubles, SSE and NEON 8 / 4; on a device whose
+target is unknown, its preferred width (``CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT`` /
+``_DOUBLE``).
 ``QUBIC_CL_VECTOR_WIDTH`` overrides it: one of 1, 2, 4, 8, 16 for both precisions, or
 two, float32 then float64 (``16,8``). ``QUBIC_CL_KERNEL_PATH=gpu`` runs the GPU path on
 any device (tests on PoCL), ``cpu`` the vector path.
@@ -36,7 +37,7 @@ from .config import ConfigError
 from .errors import UserError
 
 __all__ = ["Device", "get_device", "list_devices", "real_dtype", "NoOpenCLError",
-           "WidthError", "WIDTHS", "VECTORS_PER_ITEM", "MAX_SAMPLES_PER_ITEM",
+           "WidthError", "WIDTHS", "VECTOR_BITS", "VECTORS_PER_ITEM", "MAX_SAMPLES_PER_ITEM",
            "vector_width", "samples_per_item"]
 
 #: the vector widths the kernels are built for (samples per OpenCL vector, -DQCL_VW);
@@ -48,6 +49,11 @@ VECTORS_PER_ITEM = 8
 #: the most samples a work-item handles at any width: TOD padded to a multiple of it fit
 #: every device (N⁻¹'s default padding)
 MAX_SAMPLES_PER_ITEM = max(WIDTHS) * VECTORS_PER_ITEM
+#: the most bits of a kernel vector on a CPU: two registers of the target per vector up
+#: to this (measured on an AMD EPYC with AVX-512, PoCL compiling for AVX-512 and for
+#: AVX2: 16 floats beat 8 by 1.2-1.3× on both targets, 8 doubles beat 4 by 1.2-1.4× on
+#: AVX2 and tie with 16 on AVX-512; benchmarks/results/operator_widths.json)
+VECTOR_BITS = 512
 #: the environment variables of the width and of the kernel path
 WIDTH_ENV = "QUBIC_CL_VECTOR_WIDTH"
 PATH_ENV = "QUBIC_CL_KERNEL_PATH"
@@ -245,7 +251,7 @@ class Device:
 
     def width_choice(self, dtype) -> tuple:
         """(width, why) of the kernels' vectors for the precision ``dtype``, e.g.
-        ``(8, "device preferred 16, capped by the AVX/AVX2 target's 256-bit registers")``;
+        ``(16, "AVX/AVX2 target: two 256-bit registers per vector; device preferred 8")``;
         chosen once per device and precision."""
         dt = real_dtype(dtype)
         got = self._choices.get(dt)
@@ -263,15 +269,17 @@ class Device:
             return 1, ("GPU path: one sample per work-item" if self.is_gpu else
                        f"GPU path ({PATH_ENV}=gpu): one sample per work-item")
         pref = self.preferred_width(dt)
-        width = max([w for w in WIDTHS if w <= pref] or [1])
-        why = f"device preferred {pref}" if pref else "device has no preferred width"
         bits = self.target_bits()
         if bits:
-            native = bits // (8 * dt.itemsize)
-            if width > native:
-                width = max(w for w in WIDTHS if w <= native)
-                why += f", capped by the {_TARGET_NAMES[bits]} target's {bits}-bit registers"
-        return width, why
+            # two registers per vector, at most 512 bits (VECTOR_BITS)
+            vbits = min(VECTOR_BITS, 2 * bits)
+            width = max(w for w in WIDTHS if w <= vbits // (8 * dt.itemsize))
+            regs = "one" if vbits == bits else "two"
+            return width, (f"{_TARGET_NAMES[bits]} target: {regs} {bits}-bit register"
+                           f"{'s' if regs == 'two' else ''} per vector; device preferred "
+                           f"{pref}")
+        width = max([w for w in WIDTHS if w <= pref] or [1])
+        return width, (f"device preferred {pref}" if pref else "device has no preferred width")
 
     def preferred_width(self, dtype) -> int:
         """The device's CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT / _DOUBLE for ``dtype``."""

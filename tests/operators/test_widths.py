@@ -12,7 +12,7 @@ value), and each width stays bit-reproducible run to run."""
 import numpy as np
 import pytest
 
-from qubic_cl.device import WIDTH_ENV, Device, WidthError, _env_widths, get_device
+from qubic_cl.device import _TARGET_NAMES, WIDTH_ENV, Device, WidthError, _env_widths, get_device
 from qubic_cl.instrument.bands import sub_bands
 from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.mapmaking.blocks import block_diagonal
@@ -146,19 +146,26 @@ def test_transpose_auto_keeps_the_faster(devices, rng):
 
 
 def test_width_from_the_device(monkeypatch):
+    """On a CPU two registers of the compiler's target per vector, at most 512 bits; the
+    device's preferred width where the target is unknown; 1 on the GPU path."""
     base = get_device()
     monkeypatch.delenv(WIDTH_ENV, raising=False)
     d = Device(base.context, base.queue, gpu_path=False)
     w, why = d.width_choice(np.float32)
     assert w in (1, 2, 4, 8, 16) and "device preferred" in why
     assert d.samples_per_item(np.float32) == 8 * w
-    # a target narrower than the device's preferred width caps it
+    expect = {512: (16, 8, "one 512-bit register"), 256: (16, 8, "two 256-bit registers"),
+              128: (8, 4, "two 128-bit registers")}
+    for bits, (w32, w64, regs) in expect.items():
+        d = Device(base.context, base.queue, gpu_path=False)
+        d._target_bits, d.preferred_width = bits, lambda dt: 4
+        assert d.width_choice(np.float32) == (
+            w32, f"{_TARGET_NAMES[bits]} target: {regs} per vector; device preferred 4")
+        assert d.vector_width(np.float64) == w64
     d = Device(base.context, base.queue, gpu_path=False)
-    d._target_bits, d.preferred_width = 256, lambda dt: 16
-    assert d.width_choice(np.float32) == (
-        8, "device preferred 16, capped by the AVX/AVX2 target's 256-bit registers")
-    assert d.width_choice(np.float64)[0] == 4
-    assert d.describe_width(np.float32).startswith("vector width 8 (device preferred 16")
+    d._target_bits, d.preferred_width = 0, lambda dt: 4
+    assert d.width_choice(np.float32) == (4, "device preferred 4")
+    assert d.describe_width(np.float32) == "vector width 4 (device preferred 4)"
     # the GPU path: one sample per work-item
     g = Device(base.context, base.queue, gpu_path=True)
     assert g.vector_width(np.float32) == 1 and g.samples_per_item(np.float32) == 1
