@@ -17,8 +17,9 @@ processes applying H and Hᵀ at 10 000 and 100 000 samples, minus the TOD itsel
 With ``--widths`` the script prints instead one table of the kernels' vector widths, all
 rows measured in this run: H and Hᵀ at each width (``QUBIC_CL_VECTOR_WIDTH``: the same
 lanes in both precisions) for 992 detectors × {1 000, 10 000} samples, fraction 0.99,
-nsub {1, 4}, float32 and float64, random pointing, against the CSR baseline measured
-first; with ``--avx2-target`` the same rows again in a child process whose PoCL compiles
+nsub {1, 4}, float32 and float64, random pointing, the widths of each row timed in
+turn, ``--rounds`` times (the best kept), against the CSR baseline (the best of the
+start and the end of the run); with ``--avx2-target`` the same rows again in a child process whose PoCL compiles
 for an AVX2 CPU on this machine (``POCL_LLVM_CPU_NAME=haswell POCL_KERNELLIB_NAME=avx2``,
 its own kernel cache), the proxy of the AVX2 machines; ``--json`` writes the rows with
 the CPU (``_util.machine``):
@@ -116,24 +117,30 @@ def memory_child(nsamp):
 AVX2_TARGET = {"POCL_LLVM_CPU_NAME": "haswell", "POCL_KERNELLIB_NAME": "avx2"}
 
 
-def width_rows(widths, nsamps, target):
-    """H, Hᵀ rates [evaluations/s] at each vector width (both precisions), printed as
-    they come (``WIDTH_HEAD``) and returned as dicts."""
+def width_rows(widths, nsamps, target, rounds):
+    """H, Hᵀ rates [evaluations/s] at each vector width (both precisions), yielded as
+    dicts, one configuration (nsamp, nsub, dtype) at a time. The widths of a
+    configuration are timed in turn, ``rounds`` times, and each keeps its best rate:
+    on a shared machine the load drifts over minutes, and timing the widths one after the
+    other within a configuration keeps that drift out of their ratios."""
     base = get_device()
-    rows = []
-    for w in widths:
-        dev = Device(base.context, base.queue, widths={np.float32: w, np.float64: w},
-                     gpu_path=False)
-        for nsamp in nsamps:
-            for nsub in (1, 4):
-                for dtype in (np.float32, np.float64):
-                    H = operator(nsamp, 0.99, nsub, dtype, device=dev)
-                    f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
-                    rows.append(dict(target=target, width=w, precision=np.dtype(dtype).name,
-                                     nsamp=nsamp, nsub=nsub, fraction=0.99,
-                                     evaluations=int(H.nevaluations), H=f, HT=t))
-                    yield rows[-1]
-                    del H
+    devs = {w: Device(base.context, base.queue, widths={np.float32: w, np.float64: w},
+                      gpu_path=False) for w in widths}
+    for nsamp in nsamps:
+        for nsub in (1, 4):
+            for dtype in (np.float32, np.float64):
+                ops = {w: operator(nsamp, 0.99, nsub, dtype, device=d) for w, d in devs.items()}
+                best = dict.fromkeys(widths, (0.0, 0.0))
+                for _ in range(rounds):
+                    for w, H in ops.items():
+                        f, t = operator_rates(H, 2 if nsamp > 1000 else 3)
+                        best[w] = (max(best[w][0], f), max(best[w][1], t))
+                for w in widths:
+                    yield dict(target=target, width=w, precision=np.dtype(dtype).name,
+                               nsamp=nsamp, nsub=nsub, fraction=0.99,
+                               evaluations=int(ops[w].nevaluations), H=best[w][0],
+                               HT=best[w][1])
+                del ops
 
 
 WIDTH_HEAD = (f"{'target':>16} {'width':>5} {'dtype':>7} {'nsamp':>6} {'nsub':>4} "
@@ -146,9 +153,18 @@ def width_line(r, csr):
             f"{r['H'] / csr[0]:>6.2f} {r['HT'] / csr[1]:>6.2f}")
 
 
+def csr_best(csr):
+    """The faster CSR layout of each direction, or ``csr`` where that is faster."""
+    for interleaved in (False, True):
+        H0, f, t, _, _ = csr_baseline(1000, interleaved)
+        csr = (max(csr[0], f), max(csr[1], t))
+        del H0
+    return csr
+
+
 def widths_child(args):
     """The rows of ``width_rows`` as JSON lines on stdout (the AVX2-target process)."""
-    for r in width_rows(args.widths, args.nsamps, args.target_name):
+    for r in width_rows(args.widths, args.nsamps, args.target_name, args.rounds):
         print(json.dumps(r), flush=True)
 
 
@@ -158,25 +174,23 @@ def widths_main(args):
     print(f"machine: {cpu}")
     print(f"device: {dev.name} ({dev.compute_units} compute units); "
           f"{dev.describe_kernels()}")
-    csr = (0.0, 0.0)
-    for interleaved in (False, True):
-        H0, f, t, _, _ = csr_baseline(1000, interleaved)
-        csr = (max(csr[0], f), max(csr[1], t))
-        del H0
+    csr = csr_best((0.0, 0.0))
     print(f"CSR baseline (992 det x 1000 samples, fraction 0.99, nsub 1, float32, one "
-          f"thread, the faster layout): H {csr[0] / 1e6:.0f} M/s, H^T {csr[1] / 1e6:.0f} M/s\n")
+          f"thread, the faster layout; measured again at the end, the best kept): "
+          f"H {csr[0] / 1e6:.0f} M/s, H^T {csr[1] / 1e6:.0f} M/s\n")
     print(WIDTH_HEAD)
     print("-" * len(WIDTH_HEAD))
     native = f"native ({dev.target_bits()}-bit)" if dev.target_bits() else "native"
     rows = []
-    for r in width_rows(args.widths, args.nsamps, native):
+    for r in width_rows(args.widths, args.nsamps, native, args.rounds):
         rows.append(r)
         print(width_line(r, csr), flush=True)
     if args.avx2_target:
         env = dict(os.environ, **AVX2_TARGET,
                    POCL_CACHE_DIR=str(Path.home() / ".cache" / "pocl" / "qubic_cl-avx2"))
         cmd = [sys.executable, __file__, "--widths-child", "--target-name", "AVX2 (haswell)",
-               "--widths", *map(str, args.widths), "--nsamps", *map(str, args.nsamps)]
+               "--widths", *map(str, args.widths), "--nsamps", *map(str, args.nsamps),
+               "--rounds", str(args.rounds)]
         with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as p:
             for line in p.stdout:
                 r = json.loads(line)
@@ -184,12 +198,21 @@ def widths_main(args):
                 print(width_line(r, csr), flush=True)
         if p.returncode:
             raise SystemExit(f"the AVX2-target process failed ({p.returncode})")
+    end = csr_best(csr)
+    if end != csr:
+        print(f"\nCSR baseline at the end: H {end[0] / 1e6:.0f} M/s, H^T {end[1] / 1e6:.0f} "
+              "M/s; the ratios against the best of both:")
+        csr = end
+        print(WIDTH_HEAD)
+        print("-" * len(WIDTH_HEAD))
+        for r in rows:
+            print(width_line(r, csr))
     if args.json:
         out = {"benchmark": "benchmarks/operator.py",
                "command": ".venv/bin/python benchmarks/operator.py " + " ".join(sys.argv[1:]),
                "machine": cpu, "device": dev.name,
                "config": {"ndet": 992, "nside": NSIDE, "kmax": 8, "band_GHz": 150,
-                          "pointing": "random", "fraction": 0.99},
+                          "pointing": "random", "fraction": 0.99, "rounds": args.rounds},
                "unit": "million peak evaluations per second (detector x sample x "
                        "sub-frequency x kept peak)",
                "csr": {"H": round(csr[0] / 1e6), "HT": round(csr[1] / 1e6)},
@@ -208,6 +231,8 @@ def main():
     ap.add_argument("--avx2-target", action="store_true",
                     help="with --widths: the same rows with PoCL compiling for an AVX2 CPU")
     ap.add_argument("--json", help="with --widths: write the rows to this file")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="with --widths: rounds over the widths of each row, the best kept")
     ap.add_argument("--transpose", default="deterministic",
                     choices=("deterministic", "atomic", "auto"),
                     help="the Hᵀ mode (auto: each operator times both on its first Hᵀ and "
