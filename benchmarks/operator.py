@@ -19,9 +19,10 @@ rows measured in this run: H and Hᵀ at each width (``QUBIC_CL_VECTOR_WIDTH``: 
 lanes in both precisions) for 992 detectors × {1 000, 10 000} samples, fraction 0.99,
 nsub {1, 4}, float32 and float64, random pointing, the widths of each row timed in
 turn, ``--rounds`` times (the best kept), against the CSR baseline (the best of the
-start and the end of the run); with ``--avx2-target`` the same rows again in a child process whose PoCL compiles
-for an AVX2 CPU on this machine (``POCL_LLVM_CPU_NAME=haswell POCL_KERNELLIB_NAME=avx2``,
-its own kernel cache), the proxy of the AVX2 machines; ``--json`` writes the rows with
+start and the end of the run); with ``--avx2-target`` the same rows again in a child
+process whose PoCL compiles for an AVX2 CPU on this machine
+(``POCL_LLVM_CPU_NAME=haswell POCL_KERNELLIB_NAME=avx2``, its own kernel cache), the
+proxy of the AVX2 machines; ``--json`` writes the rows with
 the CPU (``_util.machine``):
 
     .venv/bin/python benchmarks/operator.py --widths 4 8 16 --avx2-target \
