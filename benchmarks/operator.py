@@ -22,10 +22,10 @@ turn, ``--rounds`` times (the best kept), against the CSR baseline (the best of 
 start and the end of the run); with ``--avx2-target`` the same rows again in a child
 process whose PoCL compiles for an AVX2 CPU on this machine
 (``POCL_LLVM_CPU_NAME=haswell POCL_KERNELLIB_NAME=avx2``, its own kernel cache), the
-proxy of the AVX2 machines; ``--json`` writes the rows with
-the CPU (``_util.machine``):
+proxy of the AVX2 machines; ``--json`` writes the rows with the CPU (``_util.machine``);
+``--quick``: 1 000 samples only:
 
-    .venv/bin/python benchmarks/operator.py --widths 4 8 16 --avx2-target \
+    .venv/bin/python benchmarks/operator.py --widths 4 8 16 --avx2-target --quick \
         --json benchmarks/results/operator_widths.json
 """
 from __future__ import annotations
