@@ -114,14 +114,17 @@ def operator_widths() -> str:
              f"{r['H_csr']:.2f}", f"{r['HT_csr']:.2f}"]
             for r in d["rows"] if r["nsamp"] == nsamp]
     c = d["config"]
+    more = len({r["nsamp"] for r in d["rows"]}) > 1
     out = [f"**{d['machine']}** ({d['device']}): {c['ndet']} detectors × {nsamp} samples, "
            f"nside {c['nside']}, kmax {c['kmax']}, {c['band_GHz']} GHz, {c['pointing']} "
-           f"pointing, fraction {c['fraction']}; {d['unit']}; CSR: the stored scipy matrix "
-           f"in the same run, H {d['csr']['H']} and Hᵀ {d['csr']['HT']} M/s "
-           "(`benchmarks/results/operator_widths.json`, which also holds the 1 000-sample "
-           "rows)", ""]
+           f"pointing, fraction {c['fraction']}; {d['unit']}, the best of {c['rounds']} "
+           f"rounds; CSR: the stored scipy matrix in the same run, H {d['csr']['H']} and "
+           f"Hᵀ {d['csr']['HT']} M/s (`benchmarks/results/operator_widths.json`"
+           + (", which also holds the rows of fewer samples)" if more else ")"), ""]
     out += _table(["compiled for", "width", "precision", "nsub", "H [M/s]", "Hᵀ [M/s]",
                    "H / CSR", "Hᵀ / CSR"], body)
+    if d.get("note"):
+        out += ["", d["note"]]
     return "\n".join(out + ["", f"```\n{d['command']}\n```"])
 
 
