@@ -123,7 +123,8 @@ __kernel void qcl_target_bits(__global int *out)
 #endif
 }
 """
-_TARGET_NAMES = {512: "AVX-512", 256: "AVX/AVX2", 128: "SSE/NEON"}
+#: the instruction sets of the probe's register widths
+TARGET_NAMES = {512: "AVX-512", 256: "AVX/AVX2", 128: "SSE/NEON"}
 
 
 def real_dtype(dtype) -> np.dtype:
@@ -275,7 +276,7 @@ class Device:
             vbits = min(VECTOR_BITS, 2 * bits)
             width = max(w for w in WIDTHS if w <= vbits // (8 * dt.itemsize))
             regs = "one" if vbits == bits else "two"
-            return width, (f"{_TARGET_NAMES[bits]} target: {regs} {bits}-bit register"
+            return width, (f"{TARGET_NAMES[bits]} target: {regs} {bits}-bit register"
                            f"{'s' if regs == 'two' else ''} per vector; device preferred "
                            f"{pref}")
         width = max([w for w in WIDTHS if w <= pref] or [1])

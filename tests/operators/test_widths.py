@@ -12,7 +12,7 @@ value), and each width stays bit-reproducible run to run."""
 import numpy as np
 import pytest
 
-from qubic_cl.device import _TARGET_NAMES, WIDTH_ENV, Device, WidthError, _env_widths, get_device
+from qubic_cl.device import TARGET_NAMES, WIDTH_ENV, Device, WidthError, get_device
 from qubic_cl.instrument.bands import sub_bands
 from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.mapmaking.blocks import block_diagonal
@@ -160,7 +160,7 @@ def test_width_from_the_device(monkeypatch):
         d = Device(base.context, base.queue, gpu_path=False)
         d._target_bits, d.preferred_width = bits, lambda dt: 4
         assert d.width_choice(np.float32) == (
-            w32, f"{_TARGET_NAMES[bits]} target: {regs} per vector; device preferred 4")
+            w32, f"{TARGET_NAMES[bits]} target: {regs} per vector; device preferred 4")
         assert d.vector_width(np.float64) == w64
     d = Device(base.context, base.queue, gpu_path=False)
     d._target_bits, d.preferred_width = 0, lambda dt: 4
@@ -180,7 +180,8 @@ def test_width_override(monkeypatch):
     assert d.vector_width(np.float64) == 4
     assert "-DQCL_VW=8" in d.options(np.float32)
     monkeypatch.setenv(WIDTH_ENV, "2")
-    assert _env_widths() == {np.dtype(np.float32): 2, np.dtype(np.float64): 2}
+    d = Device(base.context, base.queue, gpu_path=False)
+    assert d.vector_width(np.float32) == d.vector_width(np.float64) == 2
     for bad in ("3", "32", "x", "8,4,2", "-8"):
         monkeypatch.setenv(WIDTH_ENV, bad)
         with pytest.raises(WidthError, match=f"{WIDTH_ENV}=.*1, 2, 4, 8, 16"):
