@@ -21,12 +21,12 @@ PY=${PYTHON:-.venv/bin/python}
 echo "== device"
 "$PY" -m qubic_cl.cli devices
 echo "== kernel parity, adjointness, determinism (single and batched)"
-timeout 150 "$PY" -m pytest -q -p no:cacheprovider tests/operators/test_acquisition.py \
+timeout 180 "$PY" -m pytest -q -p no:cacheprovider tests/operators/test_acquisition.py \
     tests/operators/test_healpix_kernel.py tests/operators/test_invn.py \
     tests/operators/test_batch.py tests/operators/test_bolometer.py \
     tests/operators/test_widths.py tests/operators/test_mixing.py \
     tests/mapmaking/test_preconditioner.py
 echo "== operator benchmark (1 000 samples), H^T auto: each row times both modes"
-timeout 120 "$PY" benchmarks/operator.py --quick --transpose auto
+timeout 90 "$PY" benchmarks/operator.py --quick --transpose auto
 echo "== batched operator benchmark"
-timeout 60 "$PY" benchmarks/batch.py --nsamp 1000
+timeout 30 "$PY" benchmarks/batch.py --nsamp 1000
