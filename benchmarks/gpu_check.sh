@@ -27,6 +27,6 @@ timeout 180 "$PY" -m pytest -q -p no:cacheprovider tests/operators/test_acquisit
     tests/operators/test_widths.py tests/operators/test_mixing.py \
     tests/mapmaking/test_preconditioner.py
 echo "== operator benchmark (1 000 samples), H^T auto: each row times both modes"
-timeout 90 "$PY" benchmarks/operator.py --quick --transpose auto
+timeout 80 "$PY" benchmarks/operator.py --quick --transpose auto
 echo "== batched operator benchmark"
-timeout 30 "$PY" benchmarks/batch.py --nsamp 1000
+timeout 40 "$PY" benchmarks/batch.py --nsamp 1000
