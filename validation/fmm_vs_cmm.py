@@ -15,9 +15,10 @@ For each sky (``sky.dust_model`` ``mbb`` and ``decorrelated``; the scan's
    σ per detector of the simulation (``noise.noise_sigma``, the σ FMM's N⁻¹ is made of)
    and N⁻¹ = ``InvN(σ, nsamp, period, fknee, fslope)`` as FMM builds it (white here:
    fknee = 0). ``ComponentMapMaker.fit_beta`` fits one β_d from the configuration's
-   β_d + 0.1 with ``beta_tol`` 1e-3; each PCG to a relative residual of 1e-8 (the rise of
-   the χ² profile for Δβ = 10⁻³ is ~10⁻¹⁰ per sample, a PCG error at 1e-8 moves it by
-   ~10⁻¹³). Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
+   β_d + 0.1 with ``beta_tol`` 1e-3; each PCG to the relative residual ``mapmaking.tol``
+   = 1e-6 of FMM's noiseless sky reconstruction (the ``mbb`` sky, whose true β_d the
+   model contains exactly, checks that the profile is resolved to Δβ ~ 10⁻³ at that
+   tolerance). Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
    peak reaches; QUBIC alone (no Planck data, inside or outside the patch). β is fitted
    on the noiseless data: its noise scatter does not enter σ(r) (FMM's fixed-β_d
    likelihood does not propagate it either).
@@ -85,7 +86,6 @@ ROOT = Path(__file__).resolve().parent
 SKIES = ("mbb", "decorrelated")
 #: the likelihood of the CMB component: the paper's case 1 (CMB only, r free)
 CMB_CASE = Case(1, "CMB component of CMM", False, False, False, ("r",))
-FIT_TOL = 1e-8
 
 
 def log(msg):
@@ -108,7 +108,7 @@ def invn_like_fmm(c, sigma, acq):
                 nsamp_pad=acq.nsamp_pad, dtype=acq.dtype)
 
 
-def cmm(c, sim, beta, dtype, tods=None, tol=FIT_TOL, maxiter=1000):
+def cmm(c, sim, beta, dtype, tods=None, tol=None, maxiter=1000):
     """The ComponentMapMaker of both bands of ``sim`` at β (acquisitions in ``dtype``)."""
     acqs, invns = [], []
     for r in sim.bands.values():
@@ -118,7 +118,8 @@ def cmm(c, sim, beta, dtype, tods=None, tol=FIT_TOL, maxiter=1000):
         invns.append(invn_like_fmm(c, r.sigma, a))
     tods = [r.tod for r in sim.bands.values()] if tods is None else tods
     return ComponentMapMaker(acqs, tods, [r.sigma for r in sim.bands.values()], invns,
-                             T_d=c.sky.T_d, tol=tol, maxiter=maxiter)
+                             T_d=c.sky.T_d, tol=c.mapmaking.tol if tol is None else tol,
+                             maxiter=maxiter)
 
 
 def patch(c, sim):
@@ -153,7 +154,7 @@ def sky_stage(c, sky, out) -> dict:
              steps_chi2=[s.chi2_per_sample for s in h], steps_niter=[s.niter for s in h],
              steps_converged=[s.converged for s in h], steps_seconds=[s.seconds for s in h],
              cmb_residual_rms_qu=rms(res), cmb_rms_qu=rms(cmb_true), seconds=dt,
-             fit_seconds=fit.seconds, tol=FIT_TOL)
+             fit_seconds=fit.seconds, tol=c.mapmaking.tol)
     log(f"{sky}: β_d = {fit.beta_d:.4f} (true {c.sky.beta_d}), {len(h)} outer steps, "
         f"{sum(s.niter for s in h)} PCG iterations, converged {fit.converged}; CMB Q/U "
         f"residual RMS on the patch {rms(res)} against RMS {rms(cmb_true)} µK; {dt:.0f} s")
@@ -355,7 +356,8 @@ def main():
     result = {"rows": ordered, "skies": list(a.skies), "configuration": "small_config()",
               "nreal": cfg.analysis.nreal, "covariance": "namaster",
               "cmm": {"components": ["cmb", "dust"], "beta0": "beta_d + 0.1",
-                      "beta_tol": 1e-3, "fit_pcg_tol": FIT_TOL, "fit_precision": "float64",
+                      "beta_tol": 1e-3, "fit_pcg_tol": cfg.mapmaking.tol,
+                      "fit_precision": "float64",
                       "noise_pcg": "block", "noise_tol": cfg.mapmaking.mc_tol,
                       "noise_precision": cfg.precision, "external_data": None,
                       "likelihood": "CMB only (case 1): r free, A_lens = 1 fixed"},
