@@ -108,18 +108,19 @@ def invn_like_fmm(c, sigma, acq):
                 nsamp_pad=acq.nsamp_pad, dtype=acq.dtype)
 
 
-def cmm(c, sim, beta, dtype, tods=None, tol=None, maxiter=1000):
+def cmm(c, sim, beta, dtype, tods=None, tol=None, maxiter=1000, components=("cmb", "dust")):
     """The ComponentMapMaker of both bands of ``sim`` at β (acquisitions in ``dtype``)."""
     acqs, invns = [], []
     for r in sim.bands.values():
+        W = mixing_matrix(r.subbands.nu, beta, c.sky.T_d, components)
         a = Acquisition(r.instrument, sim.pointing, c.nside, r.subbands.nu, r.subbands.dnu,
-                        mixing=mixing_matrix(r.subbands.nu, beta, c.sky.T_d), dtype=dtype)
+                        mixing=W, dtype=dtype)
         acqs.append(a)
         invns.append(invn_like_fmm(c, r.sigma, a))
     tods = [r.tod for r in sim.bands.values()] if tods is None else tods
     return ComponentMapMaker(acqs, tods, [r.sigma for r in sim.bands.values()], invns,
-                             T_d=c.sky.T_d, tol=c.mapmaking.tol if tol is None else tol,
-                             maxiter=maxiter)
+                             components=components, T_d=c.sky.T_d,
+                             tol=c.mapmaking.tol if tol is None else tol, maxiter=maxiter)
 
 
 def patch(c, sim):
@@ -161,8 +162,11 @@ def sky_stage(c, sky, out) -> dict:
     return load_npz(path)
 
 
-def noise_stage(c, sky, out, beta) -> dict:
-    path = out / sky / "cmm_noise.npz"
+def noise_stage(c, sky, out, beta, components=("cmb", "dust")) -> dict:
+    """The CMM noise Monte-Carlo at β; ``components`` ("cmb",): the diagnostic solve of a
+    model without dust (the noise of the CMB map when nothing is separated)."""
+    name = "cmm_noise.npz" if len(components) == 2 else "cmm_noise_cmb_only.npz"
+    path = out / sky / name
     if path.is_file():
         log(f"{sky}: CMM noise Monte-Carlo reused ({path})")
         return load_npz(path)
@@ -171,7 +175,7 @@ def noise_stage(c, sky, out, beta) -> dict:
     dtype = np.dtype(c.precision)
     zero = [np.zeros_like(r.tod, np.float64) for r in sim.bands.values()]
     mm = cmm(c, sim, beta, dtype, tods=zero, tol=c.mapmaking.mc_tol,
-             maxiter=c.mapmaking.maxiter)
+             maxiter=c.mapmaking.maxiter, components=components)
     Ws = mm.mixing(beta)
     for a, W in zip(mm.acqs, Ws):
         a.set_mixing(W)
@@ -189,21 +193,20 @@ def noise_stage(c, sky, out, beta) -> dict:
     res = pcg_block(mm.problem.A_batch, B, M.apply, tol=c.mapmaking.mc_tol,
                     maxiter=c.mapmaking.maxiter, checkpoint=out / sky / ".pcg_noise.npz")
     t_pcg = time.perf_counter() - t1
-    maps = np.array([mm.pixels.unpack(r.x)[0] for r in res], np.float32)   # CMB component
+    comp = np.array([mm.pixels.unpack(r.x) for r in res], np.float32)
     dt = time.perf_counter() - t0
-    save_npz(path, maps=maps, dust=np.array([mm.pixels.unpack(r.x)[1] for r in res],
-                                            np.float32),
-             beta_d=beta, seeds=np.array(seeds), niter=[r.niter for r in res],
+    save_npz(path, maps=comp[:, 0], dust=comp[:, 1:], beta_d=beta, seeds=np.array(seeds),
+             niter=[r.niter for r in res],
              converged=[r.converged for r in res], tol=c.mapmaking.mc_tol, seconds=dt,
              pcg_seconds=t_pcg)
     (out / sky / ".pcg_noise.npz").unlink(missing_ok=True)
-    log(f"{sky}: noise Monte-Carlo of {nreal} at β = {beta:.4f}: "
+    log(f"{sky}: noise Monte-Carlo ({'+'.join(components)}) of {nreal} at β = {beta:.4f}: "
         f"{max(r.niter for r in res)} block-PCG iterations, "
         f"{sum(r.converged for r in res)} converged, {dt:.0f} s (PCG {t_pcg:.0f} s)")
     return load_npz(path)
 
 
-def spectra_stage(c, sky, out, skyf, noisef) -> dict:
+def spectra_stage(c, sky, out, skyf, noisef, name="spectra.npz") -> dict:
     seen = np.asarray(skyf["seenpix"], bool)
     nreal = c.analysis.nreal
     sky_d = dict(maps=np.asarray(skyf["maps"])[:1], fwhm=np.zeros(1),
@@ -212,7 +215,7 @@ def spectra_stage(c, sky, out, skyf, noisef) -> dict:
                    seed_planck=np.zeros(nreal, np.int64))
     key = json.dumps(json.loads(binning_key(c, CMB_CASE, [])) + [["cmm", sky]])
     t = time.perf_counter()
-    sp = cross_spectra(c, out / sky / "spectra.npz", key, [], lambda: None, noise_d, sky_d,
+    sp = cross_spectra(c, out / sky / name, key, [], lambda: None, noise_d, sky_d,
                        f"CMM {sky}", False, log)
     sp = dict(sp)
     sp["labels"] = np.array(["CMM CMB component"])
@@ -220,8 +223,8 @@ def spectra_stage(c, sky, out, skyf, noisef) -> dict:
     return sp, float(sec[np.isfinite(sec)].sum()) if sec.size else time.perf_counter() - t
 
 
-def fit_stage(c, sky, out, sp) -> dict:
-    path = out / sky / "fit.json"
+def fit_stage(c, sky, out, sp, name="fit.json") -> dict:
+    path = out / sky / name
     if path.is_file():
         log(f"{sky}: fit reused ({path})")
         return json.loads(path.read_text())
@@ -253,12 +256,33 @@ def cmm_row(c, sky, out) -> dict:
                                          skyf["steps_niter"])],
         "noise_pcg_iterations": int(np.max(noisef["niter"])),
         "noise_converged": int(np.sum(noisef["converged"])),
+        "ell_eff": [float(x) for x in sp["ell_eff"]],
+        "noise_bb": np.asarray(sp["noise"], float).mean(0)[0].tolist(),
+        "data_bb": (np.asarray(sp["signal"], float).mean(0)
+                    - np.asarray(sp["noise"], float).mean(0))[0].tolist(),
         "cmb_residual_rms_qu": [float(x) for x in skyf["cmb_residual_rms_qu"]],
         "cmb_rms_qu": [float(x) for x in skyf["cmb_rms_qu"]],
         "stage_seconds": {"sky_fit": float(skyf["seconds"]),
                           "noise": float(noisef["seconds"]), "spectra": spec_sec,
                           "fit": fit["fit_seconds"]},
     }
+
+
+def cmb_only_diagnostic(c, sky, out) -> dict:
+    """σ(r) when the CMB map's noise is that of a CMM model without dust (the sky signal
+    the CMB component of the two-component fit): how much of CMM's σ(r) the separation of
+    the dust costs, and how much QUBIC alone without it gives."""
+    skyf = sky_stage(c, sky, out)
+    noisef = noise_stage(c, sky, out, float(skyf["beta_d"]), components=("cmb",))
+    (out / sky / "cmb_only").mkdir(exist_ok=True)
+    sp, spec_sec = spectra_stage(c, sky, out, skyf, noisef, "cmb_only/spectra.npz")
+    fit = fit_stage(c, sky, out, sp, "cmb_only/fit.json")
+    return {"sky": sky, "method": "CMM, model without dust (noise diagnostic)",
+            "r_bias": fit["r_bias"], "r_bias_error": fit["r_bias_error"],
+            "sigma_r": fit["sigma_r"], "sigma_r_fisher": fit["sigma_r_fisher"],
+            "noise_pcg_iterations": int(np.max(noisef["niter"])),
+            "noise_seconds": float(noisef["seconds"]), "spectra_seconds": spec_sec,
+            "noise_bb": np.asarray(sp["noise"], float).mean(0)[0].tolist()}
 
 
 def fmm_rows(skies) -> list:
@@ -334,6 +358,8 @@ def main():
     p.add_argument("--skies", nargs="+", default=list(SKIES), choices=SKIES)
     p.add_argument("--stage", choices=("sky", "noise", "all"), default="all",
                    help="stop after this stage for every sky")
+    p.add_argument("--diagnostic", action="store_true",
+                   help="also the noise of a CMM model without dust, on the first sky")
     a = p.parse_args()
     t0 = time.perf_counter()
     cfg = small_config()
@@ -350,6 +376,8 @@ def main():
         rows.append(cmm_row(c, sky, a.out))
     if a.stage != "all":
         return
+    diag = [cmb_only_diagnostic(scan_config(cfg, a.skies[0], 1), a.skies[0], a.out)] \
+        if a.diagnostic else []
     fmm = fmm_rows(a.skies)
     ordered = [r for sky in a.skies for r in [x for x in fmm if x["sky"] == sky]
                + [x for x in rows if x["sky"] == sky]]
@@ -363,6 +391,7 @@ def main():
                       "likelihood": "CMB only (case 1): r free, A_lens = 1 fixed"},
               "fmm": "validation/results/scan_small.json rows nrec 1, 2 (cases 3, 4: "
                      "QUBIC + Planck 100-353 GHz, CMB + MBB likelihood, r, A_d, alpha_d)",
+              "diagnostics": diag,
               "seconds": time.perf_counter() - t0,
               "seconds_total": {"CMM": {r["sky"]: total_seconds(r) for r in rows},
                                 "FMM": {f"{r['sky']} nrec {r['nrec']}": total_seconds(r)

@@ -26,7 +26,8 @@ FIGURES = ["validation/results/sigma_r_vs_nreal_full.png",
            "validation/results/pcg_tolerance.png",
            "validation/results/namaster_covariance.png",
            "validation/results/scan_small.png",
-           "validation/results/scan_full.png"]
+           "validation/results/scan_full.png",
+           "validation/results/fmm_vs_cmm_small.png"]
 
 
 def on_files(files, config):

@@ -284,6 +284,35 @@ def scan_full() -> str:
     return _scan_table("full")
 
 
+def fmm_vs_cmm() -> str:
+    """FMM (the scan's cases 3 / 4) against CMM (the CMB component's BB) on the small
+    configuration (``validation/results/fmm_vs_cmm_small.json``, validation/fmm_vs_cmm.py)."""
+    d = _load(VALID / "fmm_vs_cmm_small.json")
+    body = []
+    for r in d["rows"]:
+        s = r["stage_seconds"]
+        if r["method"] == "CMM":
+            method, beta = "CMM (CMB component)", f"{r['beta_d_fitted']:.4f}"
+            its = (f"{r['outer_steps']} β steps, {sum(r['fit_pcg_iterations'])} PCG it.; "
+                   f"noise {r['noise_pcg_iterations']} block it.")
+            keys = ("sky_fit", "noise", "spectra", "fit")
+        else:
+            method = f"FMM nrec {r['nrec']} + Planck (case {r['case']})"
+            beta, its = f"{r.get('beta_d', 1.54)} (fixed)", "-"
+            keys = ("sky_reconstruction", "noise", "spectra", "fit")
+        sec = [s.get(k) or 0.0 for k in keys]
+        body.append([r["sky"], method, _pm(r), f"{r['sigma_r']:.4f}",
+                     f"{r['sigma_r_fisher']:.4f}", f"{r['r_total']:.4f}",
+                     f"{r['chi2_best']:.2f} / {r['ndof']}", beta, its,
+                     " / ".join(f"{x:.0f}" for x in sec) + f" ({sum(sec):.0f})"])
+    header = ["sky", "method", "r bias (± MC scatter)", "σ(r) emcee", "σ(r) Fisher",
+              "√(bias² + σ²)", "χ² / dof", "β_d", "iterations",
+              "seconds: sky / noise / spectra / fit (total)"]
+    note = (f"covariance `{d['covariance']}`, {d['nreal']} noise realisations "
+            "(`validation/results/fmm_vs_cmm_small.json`)")
+    return "\n".join([note, ""] + _table(header, body))
+
+
 def configuration() -> str:
     return config_reference.markdown()
 
@@ -295,6 +324,8 @@ TABLES = {"montecarlo": montecarlo, "operator": operator, "mpi": mpi,
           "scan-small": scan_small}
 if (VALID / "scan_full.json").is_file():
     TABLES["scan-full"] = scan_full
+if (VALID / "fmm_vs_cmm_small.json").is_file():
+    TABLES["fmm-vs-cmm"] = fmm_vs_cmm
 
 
 def render(name: str) -> str:
