@@ -66,6 +66,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from qubic_cl.analysis.likelihood import GaussianLikelihood
+from qubic_cl.analysis.namaster_covariance import case_cross_spectra
+from qubic_cl.analysis.spectra import upper_triangle
 from qubic_cl.cmm import ComponentMapMaker, mixing_matrix
 from qubic_cl.instrument.bands import SubBands
 from qubic_cl.io import load_npz, save_npz, save_text
@@ -79,8 +82,9 @@ from qubic_cl.sky.model import cmb_from_config
 from qubic_cl.workflows.cases import Case, small_config
 from qubic_cl.workflows.forecast import cross_spectra
 from qubic_cl.workflows.forecast_files import binning_key
+from qubic_cl.workflows.forecast_fit import case_likelihood
 from qubic_cl.workflows.montecarlo import noise_config
-from qubic_cl.workflows.scan import fit_point, scan_config
+from qubic_cl.workflows.scan import _best_fit, fit_point, scan_config
 
 ROOT = Path(__file__).resolve().parent
 SKIES = ("mbb", "decorrelated")
@@ -234,14 +238,34 @@ def fit_stage(c, sky, out, sp, name="fit.json") -> dict:
     return row
 
 
+def noiseless_r(c, out, sp, maps) -> list:
+    """The best-fit r of the BB spectra of noiseless CMB maps ``maps`` (k, 3, npix)
+    [µK_CMB] alone, with the likelihood and the mask of the spectra ``sp``: the part of
+    the bias that is the sky's (no Monte-Carlo error)."""
+    a = c.analysis
+    cs = case_cross_spectra(sp, nlb=a.nlb, lmin=a.lmin, lmax=a.lmax or None,
+                            cache_dir=out / "workspaces")
+    cs.prepare()
+    lk = case_likelihood(c, CMB_CASE, sp, cache_dir=out / "workspaces")
+    out_r = []
+    for m in maps:
+        bb = upper_triangle(cs.compute(np.asarray(m, np.float64)[None]))
+        like = GaussianLikelihood(bb.ravel(), lk["icov"], lk["model"], lk["params"])
+        out_r.append(float(_best_fit(like, [0.0])[0]))
+    return out_r
+
+
 def cmm_row(c, sky, out) -> dict:
     skyf = sky_stage(c, sky, out)
     beta = float(skyf["beta_d"])
     noisef = noise_stage(c, sky, out, beta)
     sp, spec_sec = spectra_stage(c, sky, out, skyf, noisef)
     fit = fit_stage(c, sky, out, sp)
+    r_cmm, r_input = noiseless_r(c, out, sp, [np.asarray(skyf["maps"])[0], cmb_from_config(c)])
     return {
-        "sky": sky, "method": "CMM", "nrec": None, "r_fiducial": fit["r_fiducial"],
+        "sky": sky, "method": "CMM",
+        "r_noiseless": r_cmm, "r_noiseless_input_cmb": r_input, "r_single": fit["r_single"],
+        "nrec": None, "r_fiducial": fit["r_fiducial"],
         "r_best": fit["r_best"], "r_bias": fit["r_bias"],
         "r_bias_error": fit["r_bias_error"], "r_single_std": fit["r_single_std"],
         "sigma_r": fit["sigma_r"], "sigma_r_fisher": fit["sigma_r_fisher"],
@@ -298,6 +322,8 @@ def fmm_rows(skies) -> list:
                 "sigma_r": r["sigma_r"], "sigma_r_fisher": r["sigma_r_fisher"],
                 "r_total": r["r_total"], "chi2_best": r["chi2_best"], "ndof": r["ndof"],
                 "covariance": r["covariance"], "nreal": r["nreal"], "maps": r["maps"],
+                "r_shift_vs_mbb": r.get("r_shift_vs_mbb"),
+                "r_shift_vs_mbb_error": r.get("r_shift_vs_mbb_error"),
                 "stage_seconds": r["stage_seconds"]})
     return rows
 
@@ -307,9 +333,9 @@ def total_seconds(r) -> float:
 
 
 def markdown(rows) -> str:
-    lines = ["| sky | method | r bias | σ(r) | σ(r) Fisher | total | β_d fitted | "
+    lines = ["| sky | method | r bias | shift from mbb | σ(r) | σ(r) Fisher | total | β_d fitted | "
              "outer steps / PCG iterations | seconds (sky, noise, spectra, fit) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         s = r["stage_seconds"]
         if r["method"] == "CMM":
@@ -322,8 +348,10 @@ def markdown(rows) -> str:
             meth = f"FMM nrec {r['nrec']} (case {r['case']})"
             beta, its = "1.54 (fixed)", "—"
             sec = [s["sky_reconstruction"], s["noise"], s["spectra"], s["fit"]]
+        shift = "—" if r.get("r_shift_vs_mbb") is None else \
+            f"{r['r_shift_vs_mbb']:+.4f} ± {r['r_shift_vs_mbb_error']:.4f}"
         lines.append(
-            f"| {r['sky']} | {meth} | {r['r_bias']:+.4f} ± {r['r_bias_error']:.4f} | "
+            f"| {r['sky']} | {meth} | {r['r_bias']:+.4f} ± {r['r_bias_error']:.4f} | {shift} | "
             f"{r['sigma_r']:.4f} | {r['sigma_r_fisher']:.4f} | {r['r_total']:.4f} | {beta} | "
             f"{its} | {', '.join(f'{x:.0f}' for x in sec)} (total {sum(sec):.0f}) |")
     return "\n".join(lines) + "\n"
@@ -379,6 +407,13 @@ def main():
     diag = [cmb_only_diagnostic(scan_config(cfg, a.skies[0], 1), a.skies[0], a.out)] \
         if a.diagnostic else []
     fmm = fmm_rows(a.skies)
+    mbb = next((r for r in rows if r["sky"] == "mbb"), None)
+    for r in rows:
+        if mbb is not None and r is not mbb:
+            d = np.array(r["r_single"]) - np.array(mbb["r_single"])
+            r["r_shift_vs_mbb"] = r["r_best"] - mbb["r_best"]
+            r["r_shift_vs_mbb_error"] = float(d.std(ddof=1) / np.sqrt(d.size))
+            r["r_noiseless_shift_vs_mbb"] = r["r_noiseless"] - mbb["r_noiseless"]
     ordered = [r for sky in a.skies for r in [x for x in fmm if x["sky"] == sky]
                + [x for x in rows if x["sky"] == sky]]
     result = {"rows": ordered, "skies": list(a.skies), "configuration": "small_config()",

@@ -301,12 +301,14 @@ def fmm_vs_cmm() -> str:
             beta, its = f"{r.get('beta_d', 1.54)} (fixed)", "-"
             keys = ("sky_reconstruction", "noise", "spectra", "fit")
         sec = [s.get(k) or 0.0 for k in keys]
-        body.append([r["sky"], method, _pm(r), f"{r['sigma_r']:.4f}",
+        shift = "-" if r.get("r_shift_vs_mbb") is None else \
+            f"{r['r_shift_vs_mbb']:+.4f} ± {r['r_shift_vs_mbb_error']:.4f}"
+        body.append([r["sky"], method, _pm(r), shift, f"{r['sigma_r']:.4f}",
                      f"{r['sigma_r_fisher']:.4f}", f"{r['r_total']:.4f}",
                      f"{r['chi2_best']:.2f} / {r['ndof']}", beta, its,
                      " / ".join(f"{x:.0f}" for x in sec) + f" ({sum(sec):.0f})"])
-    header = ["sky", "method", "r bias (± MC scatter)", "σ(r) emcee", "σ(r) Fisher",
-              "√(bias² + σ²)", "χ² / dof", "β_d", "iterations",
+    header = ["sky", "method", "r bias (± MC scatter)", "shift from mbb", "σ(r) emcee",
+              "σ(r) Fisher", "√(bias² + σ²)", "χ² / dof", "β_d", "iterations",
               "seconds: sky / noise / spectra / fit (total)"]
     note = (f"covariance `{d['covariance']}`, {d['nreal']} noise realisations "
             "(`validation/results/fmm_vs_cmm_small.json`)")
