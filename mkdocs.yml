@@ -68,6 +68,7 @@ nav:
   - Results:
       - "σ(r) at full scale": results/sigma_r.md
       - "When spectral imaging pays": results/scan.md
+      - "Frequency against component map-making": results/fmm_vs_cmm.md
       - Performance: results/performance.md
       - Validation: results/validation.md
   - Reference:

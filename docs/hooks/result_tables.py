@@ -305,12 +305,14 @@ def fmm_vs_cmm() -> str:
             f"{r['r_shift_vs_mbb']:+.4f} ± {r['r_shift_vs_mbb_error']:.4f}"
         body.append([r["sky"], method, _pm(r), shift, f"{r['sigma_r']:.4f}",
                      f"{r['sigma_r_fisher']:.4f}", f"{r['r_total']:.4f}",
-                     f"{r['chi2_best']:.2f} / {r['ndof']}", beta, its,
+                     f"{r['chi2_best']:.3g} / {r['ndof']}", beta, its,
                      " / ".join(f"{x:.0f}" for x in sec) + f" ({sum(sec):.0f})"])
     header = ["sky", "method", "r bias (± MC scatter)", "shift from mbb", "σ(r) emcee",
               "σ(r) Fisher", "√(bias² + σ²)", "χ² / dof", "β_d", "iterations",
               "seconds: sky / noise / spectra / fit (total)"]
-    note = (f"covariance `{d['covariance']}`, {d['nreal']} noise realisations "
+    diag = "".join(f"; the CMB map of a CMM model without dust ({x['sky']} sky, noise "
+                   f"diagnostic): σ(r) {x['sigma_r']:.4f}" for x in d.get("diagnostics", []))
+    note = (f"covariance `{d['covariance']}`, {d['nreal']} noise realisations{diag} "
             "(`validation/results/fmm_vs_cmm_small.json`)")
     return "\n".join([note, ""] + _table(header, body))
 
