@@ -16,9 +16,10 @@ For each sky (``sky.dust_model`` ``mbb`` and ``decorrelated``; the scan's
    and N⁻¹ = ``InvN(σ, nsamp, period, fknee, fslope)`` as FMM builds it (white here:
    fknee = 0). ``ComponentMapMaker.fit_beta`` fits one β_d from the configuration's
    β_d + 0.1 with ``beta_tol`` 1e-3; each PCG to the relative residual ``mapmaking.tol``
-   = 1e-6 of FMM's noiseless sky reconstruction (the ``mbb`` sky, whose true β_d the
-   model contains exactly, checks that the profile is resolved to Δβ ~ 10⁻³ at that
-   tolerance). Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
+   = 1e-6 of FMM's noiseless sky reconstruction. The ``mbb`` sky, whose true β_d the
+   model contains exactly, measures what that tolerance resolves: its profile bottoms
+   out at χ² ≈ 7·10⁻⁷ per sample (the PCG error), and β_d comes out 0.0019 from the
+   truth. Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
    peak reaches; QUBIC alone (no Planck data, inside or outside the patch). β is fitted
    on the noiseless data: its noise scatter does not enter σ(r) (FMM's fixed-β_d
    likelihood does not propagate it either).
@@ -43,7 +44,18 @@ For each sky (``sky.dust_model`` ``mbb`` and ``decorrelated``; the scan's
    covariance ``namaster`` of one realisation; **bias** = best-fit r of the
    noise-debiased mean data vector − fiducial r (0), with its Monte-Carlo scatter (the
    spread of the 16 single-realisation best fits / 4); **σ(r)** the emcee posterior
-   standard deviation; total √(bias² + σ²): the definitions of the scan's rows.
+   standard deviation; total √(bias² + σ²): the definitions of the scan's rows. Also
+   the best-fit r of the noiseless CMB component's BB alone and of the input CMB's
+   (``r_noiseless``, ``r_noiseless_input_cmb``: the sky's part of the bias, with no
+   Monte-Carlo error), and, for the other skies, the shift of r̂ from the ``mbb`` sky,
+   paired through the noise seeds (the noise maps differ a little: each sky's
+   Monte-Carlo is at its own fitted β).
+
+``--diagnostic``: the same 16 noise TOD solved by a CMM model without dust (components
+``("cmb",)``, ``<mbb>/cmm_noise_cmb_only.npz``) and fitted with the ``mbb`` CMB map as
+the sky (``<mbb>/cmb_only/``): σ(r) when nothing is separated, QUBIC alone, so that the
+cost of the dust separation and the cost of the unregularised edges can be told apart
+(``diagnostics`` of the JSON).
 
 Then ``validation/results/fmm_vs_cmm_small.json`` (the CMM rows and the FMM rows of
 ``scan_small.json`` for the same skies, nrec 1 and 2: the forecast's cases 3 and 4,
@@ -53,7 +65,10 @@ time of each CMM stage on this machine; FMM's from the scan rows' ``stage_second
 
 Every stage is a file in ``--out``, skipped when present: a killed run resumes.
 
-    PYTHONPATH=. .venv/bin/python validation/fmm_vs_cmm.py --out /tmp/fmm_vs_cmm_small
+    PYTHONPATH=. .venv/bin/python validation/fmm_vs_cmm.py --out /tmp/fmm_vs_cmm_small --diagnostic
+
+The run kept (``validation/results/fmm_vs_cmm_small.json``) took 22 min of stages on 2
+shared cores (load 4–6).
 """
 from __future__ import annotations
 
