@@ -15,11 +15,13 @@ For each sky (``sky.dust_model`` ``mbb`` and ``decorrelated``; the scan's
    σ per detector of the simulation (``noise.noise_sigma``, the σ FMM's N⁻¹ is made of)
    and N⁻¹ = ``InvN(σ, nsamp, period, fknee, fslope)`` as FMM builds it (white here:
    fknee = 0). ``ComponentMapMaker.fit_beta`` fits one β_d from the configuration's
-   β_d + 0.1 with ``beta_tol`` 1e-3; each PCG to the relative residual ``mapmaking.tol``
-   = 1e-6 of FMM's noiseless sky reconstruction. The ``mbb`` sky, whose true β_d the
-   model contains exactly, measures what that tolerance resolves: its profile bottoms
-   out at χ² ≈ 7·10⁻⁷ per sample (the PCG error), and β_d comes out 0.0019 from the
-   truth. Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
+   β_d + 0.1 with ``beta_tol`` 1e-3; each PCG to the relative residual ``--fit-tol``
+   = 1e-8, float64. At FMM's sky tolerance (``mapmaking.tol`` = 1e-6) the profile of the
+   ``mbb`` sky, whose true β_d the model contains exactly, bottoms out at χ² ≈ 7–9·10⁻⁷
+   per sample, the PCG error, which varies with the start by more than the profile rises
+   within Δβ ≈ 0.03 of the minimum (the rise is ≈ 2·10⁻⁴ Δβ² per sample). At 1e-8,
+   χ²(1.5400) = 4.1·10⁻¹⁰ and χ²(1.5419) = 1.14·10⁻⁹ per sample, the difference the
+   curvature predicts: 1e-8 resolves Δβ ≈ 10⁻³. Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
    peak reaches; QUBIC alone (no Planck data, inside or outside the patch). β is fitted
    on the noiseless data: its noise scatter does not enter σ(r) (FMM's fixed-β_d
    likelihood does not propagate it either).
@@ -99,12 +101,14 @@ from qubic_cl.workflows.forecast import cross_spectra
 from qubic_cl.workflows.forecast_files import binning_key
 from qubic_cl.workflows.forecast_fit import case_likelihood
 from qubic_cl.workflows.montecarlo import noise_config
-from qubic_cl.workflows.scan import _best_fit, fit_point, scan_config
+from qubic_cl.workflows.scan import _best_fit, _fingerprint, fit_point, scan_config
 
 ROOT = Path(__file__).resolve().parent
 SKIES = ("mbb", "decorrelated")
 #: the likelihood of the CMB component: the paper's case 1 (CMB only, r free)
 CMB_CASE = Case(1, "CMB component of CMM", False, False, False, ("r",))
+#: relative residual of each PCG of the β fit (docstring, stage 1)
+FIT_TOL = 1e-8
 
 
 def log(msg):
@@ -153,15 +157,15 @@ def patch(c, sim):
     return cov / cov.max() > c.mapmaking.coverage_cut
 
 
-def sky_stage(c, sky, out) -> dict:
+def sky_stage(c, sky, out, fit_tol=FIT_TOL) -> dict:
     path = out / sky / "cmm_sky.npz"
-    if path.is_file():
+    if path.is_file() and float(load_npz(path)["tol"]) == fit_tol:
         log(f"{sky}: CMM sky fit reused ({path})")
         return load_npz(path)
     t0 = time.perf_counter()
     sim = simulate(c)
     beta0 = c.sky.beta_d + 0.1
-    mm = cmm(c, sim, beta0, np.float64)
+    mm = cmm(c, sim, beta0, np.float64, tol=fit_tol)
     fit = mm.fit_beta(beta0, beta_tol=1e-3)
     seen = patch(c, sim)
     cmb_true = cmb_from_config(c)
@@ -174,7 +178,7 @@ def sky_stage(c, sky, out) -> dict:
              steps_chi2=[s.chi2_per_sample for s in h], steps_niter=[s.niter for s in h],
              steps_converged=[s.converged for s in h], steps_seconds=[s.seconds for s in h],
              cmb_residual_rms_qu=rms(res), cmb_rms_qu=rms(cmb_true), seconds=dt,
-             fit_seconds=fit.seconds, tol=c.mapmaking.tol)
+             fit_seconds=fit.seconds, tol=fit_tol)
     log(f"{sky}: β_d = {fit.beta_d:.4f} (true {c.sky.beta_d}), {len(h)} outer steps, "
         f"{sum(s.niter for s in h)} PCG iterations, converged {fit.converged}; CMB Q/U "
         f"residual RMS on the patch {rms(res)} against RMS {rms(cmb_true)} µK; {dt:.0f} s")
@@ -186,7 +190,7 @@ def noise_stage(c, sky, out, beta, components=("cmb", "dust")) -> dict:
     model without dust (the noise of the CMB map when nothing is separated)."""
     name = "cmm_noise.npz" if len(components) == 2 else "cmm_noise_cmb_only.npz"
     path = out / sky / name
-    if path.is_file():
+    if path.is_file() and float(load_npz(path)["beta_d"]) == beta:
         log(f"{sky}: CMM noise Monte-Carlo reused ({path})")
         return load_npz(path)
     t0 = time.perf_counter()
@@ -245,8 +249,10 @@ def spectra_stage(c, sky, out, skyf, noisef, name="spectra.npz") -> dict:
 def fit_stage(c, sky, out, sp, name="fit.json") -> dict:
     path = out / sky / name
     if path.is_file():
-        log(f"{sky}: fit reused ({path})")
-        return json.loads(path.read_text())
+        row = json.loads(path.read_text())
+        if row.get("spectra_fingerprint") == _fingerprint(sp):
+            log(f"{sky}: fit reused ({path})")
+            return row
     point = SimpleNamespace(sky=sky, nrec=None, case=lambda: CMB_CASE)
     row = fit_point(c, point, sp, log, cache_dir=out / "workspaces")
     save_text(path, json.dumps(row, indent=1))
@@ -270,8 +276,8 @@ def noiseless_r(c, out, sp, maps) -> list:
     return out_r
 
 
-def cmm_row(c, sky, out) -> dict:
-    skyf = sky_stage(c, sky, out)
+def cmm_row(c, sky, out, fit_tol=FIT_TOL) -> dict:
+    skyf = sky_stage(c, sky, out, fit_tol)
     beta = float(skyf["beta_d"])
     noisef = noise_stage(c, sky, out, beta)
     sp, spec_sec = spectra_stage(c, sky, out, skyf, noisef)
@@ -307,11 +313,11 @@ def cmm_row(c, sky, out) -> dict:
     }
 
 
-def cmb_only_diagnostic(c, sky, out) -> dict:
+def cmb_only_diagnostic(c, sky, out, fit_tol=FIT_TOL) -> dict:
     """σ(r) when the CMB map's noise is that of a CMM model without dust (the sky signal
     the CMB component of the two-component fit): how much of CMM's σ(r) the separation of
     the dust costs, and how much QUBIC alone without it gives."""
-    skyf = sky_stage(c, sky, out)
+    skyf = sky_stage(c, sky, out, fit_tol)
     noisef = noise_stage(c, sky, out, float(skyf["beta_d"]), components=("cmb",))
     (out / sky / "cmb_only").mkdir(exist_ok=True)
     sp, spec_sec = spectra_stage(c, sky, out, skyf, noisef, "cmb_only/spectra.npz")
@@ -401,6 +407,8 @@ def main():
     p.add_argument("--skies", nargs="+", default=list(SKIES), choices=SKIES)
     p.add_argument("--stage", choices=("sky", "noise", "all"), default="all",
                    help="stop after this stage for every sky")
+    p.add_argument("--fit-tol", type=float, default=FIT_TOL,
+                   help="relative residual of each PCG of the β fit")
     p.add_argument("--diagnostic", action="store_true",
                    help="also the noise of a CMM model without dust, on the first sky")
     a = p.parse_args()
@@ -411,15 +419,16 @@ def main():
         c = scan_config(cfg, sky, 1)
         (a.out / sky).mkdir(parents=True, exist_ok=True)
         if a.stage == "sky":
-            sky_stage(c, sky, a.out)
+            sky_stage(c, sky, a.out, a.fit_tol)
             continue
         if a.stage == "noise":
-            noise_stage(c, sky, a.out, float(sky_stage(c, sky, a.out)["beta_d"]))
+            noise_stage(c, sky, a.out, float(sky_stage(c, sky, a.out, a.fit_tol)["beta_d"]))
             continue
-        rows.append(cmm_row(c, sky, a.out))
+        rows.append(cmm_row(c, sky, a.out, a.fit_tol))
     if a.stage != "all":
         return
-    diag = [cmb_only_diagnostic(scan_config(cfg, a.skies[0], 1), a.skies[0], a.out)] \
+    diag = [cmb_only_diagnostic(scan_config(cfg, a.skies[0], 1), a.skies[0], a.out,
+                                a.fit_tol)] \
         if a.diagnostic else []
     fmm = fmm_rows(a.skies)
     mbb = next((r for r in rows if r["sky"] == "mbb"), None)
@@ -434,7 +443,7 @@ def main():
     result = {"rows": ordered, "skies": list(a.skies), "configuration": "small_config()",
               "nreal": cfg.analysis.nreal, "covariance": "namaster",
               "cmm": {"components": ["cmb", "dust"], "beta0": "beta_d + 0.1",
-                      "beta_tol": 1e-3, "fit_pcg_tol": cfg.mapmaking.tol,
+                      "beta_tol": 1e-3, "fit_pcg_tol": a.fit_tol,
                       "fit_precision": "float64",
                       "noise_pcg": "block", "noise_tol": cfg.mapmaking.mc_tol,
                       "noise_precision": cfg.precision, "external_data": None,
