@@ -21,10 +21,10 @@ For each sky (``sky.dust_model`` ``mbb`` and ``decorrelated``; the scan's
    per sample, the PCG error, which varies with the start by more than the profile rises
    within Δβ ≈ 0.03 of the minimum (the rise is ≈ 2·10⁻⁴ Δβ² per sample). At 1e-8,
    χ²(1.5400) = 4.1·10⁻¹⁰ and χ²(1.5419) = 1.14·10⁻⁹ per sample, the difference the
-   curvature predicts: 1e-8 resolves Δβ ≈ 10⁻³. Components CMB and dust (T_d = 20 K, ν₀ = 353 GHz); unknowns on every pixel a
-   peak reaches; QUBIC alone (no Planck data, inside or outside the patch). β is fitted
-   on the noiseless data: its noise scatter does not enter σ(r) (FMM's fixed-β_d
-   likelihood does not propagate it either).
+   curvature predicts: 1e-8 resolves Δβ ≈ 10⁻³. Components CMB and dust (T_d = 20 K,
+   ν₀ = 353 GHz); unknowns on every pixel a peak reaches; QUBIC alone (no Planck data,
+   inside or outside the patch). β is fitted on the noiseless data: its noise scatter
+   does not enter σ(r) (FMM's fixed-β_d likelihood does not propagate it either).
 2. **Noise Monte-Carlo** (``<sky>/cmm_noise.npz``): at the fitted β (fixed: the solve is
    linear), the component maps of the 16 noise-only TOD realisations of FMM's Monte-Carlo
    (the same seeds, ``montecarlo.noise_config(c, k).noise.seed``, the same draws of
