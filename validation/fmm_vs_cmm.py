@@ -69,8 +69,8 @@ Every stage is a file in ``--out``, skipped when present: a killed run resumes.
 
     PYTHONPATH=. .venv/bin/python validation/fmm_vs_cmm.py --out /tmp/fmm_vs_cmm_small --diagnostic
 
-The run kept (``validation/results/fmm_vs_cmm_small.json``) took 22 min of stages on 2
-shared cores (load 4–6).
+The run kept (``validation/results/fmm_vs_cmm_small.json``) took 31 min on 2 shared
+cores (load 4–6).
 """
 from __future__ import annotations
 
