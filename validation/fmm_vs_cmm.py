@@ -67,7 +67,7 @@ time of each CMM stage on this machine; FMM's from the scan rows' ``stage_second
 
 Every stage is a file in ``--out``, skipped when present: a killed run resumes.
 
-    PYTHONPATH=. .venv/bin/python validation/fmm_vs_cmm.py --out /tmp/fmm_vs_cmm_small --diagnostic
+    .venv/bin/python validation/fmm_vs_cmm.py --out OUT --diagnostic
 
 The run kept (``validation/results/fmm_vs_cmm_small.json``) took 31 min on 2 shared
 cores (load 4–6).
@@ -402,7 +402,7 @@ def plot(path, rows):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("/tmp/fmm_vs_cmm_small"),
+    p.add_argument("--out", type=Path, default=Path("fmm_vs_cmm_small"),
                    help="folder of the stage files (resumable)")
     p.add_argument("--skies", nargs="+", default=list(SKIES), choices=SKIES)
     p.add_argument("--stage", choices=("sky", "noise", "all"), default="all",
