@@ -106,9 +106,9 @@ def test_external_term_refuses_bad_input():
 
 def test_external_data_regularise_the_edges(case):
     """At the true β_d, QUBIC alone leaves the pixels outside the patch (reached by few
-    peaks) unconstrained: measured CMB Q/U residual 28-65× their RMS there after the fit;
-    with the Planck-like maps it is < 1 % of it, inside the patch the CMB stays within
-    1e-4 of its RMS, and the PCG takes ~6× fewer iterations."""
+    peaks) unconstrained: measured CMB Q/U residual 43× and 155× their RMS there; with the
+    Planck-like maps < 1e-7 of it (asserted < 1 %), inside the patch the CMB within 4e-5
+    of its RMS, and the PCG takes 47 iterations instead of 287."""
     inst, acq, Hj, s_true, patch, good = case
     tod = Hj(np.einsum("jc,csp->jsp", mixing_matrix(SUB.nu, BETA), s_true))
     sig = np.full(inst.ndet, SIGMA)
