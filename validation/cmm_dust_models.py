@@ -32,7 +32,7 @@ import fmm_vs_cmm as fc  # noqa: E402  (the comparison's set-up, reused)
 from qubic_cl.io import load_npz, save_npz  # noqa: E402
 from qubic_cl.sky.model import cmb_from_config  # noqa: E402
 from qubic_cl.workflows.cases import small_config  # noqa: E402
-from qubic_cl.workflows.scan import scan_config  # noqa: E402
+from qubic_cl.workflows.scan import SKIES, scan_config  # noqa: E402
 
 MODES = ("constant", "beta-map", "blind")
 
@@ -59,7 +59,11 @@ def main():
     p.add_argument("--fmm-vs-cmm", type=Path, required=True,
                    help="the --out folder of validation/fmm_vs_cmm.py (its spectra stage)")
     p.add_argument("--out", type=Path, default=Path("cmm_dust_models"))
-    p.add_argument("--skies", nargs="+", default=["decorrelated"], choices=fc.SKIES)
+    p.add_argument("--skies", nargs="+", default=["decorrelated"], choices=SKIES)
+    p.add_argument("--spectra-sky", choices=fc.SKIES,
+                   help="the sky whose spectra stage gives the mask, binning and noise "
+                        "covariance of the noiseless r (default: each sky's own); the "
+                        "same patch and noise, the covariance of a slightly other β_d")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--nside-beta", type=int, default=2)
     p.add_argument("--fit-tol", type=float, default=fc.FIT_TOL)
@@ -69,7 +73,7 @@ def main():
     rows = []
     for sky in a.skies:
         c = scan_config(cfg, sky, 1)
-        spath = a.fmm_vs_cmm / sky / "spectra.npz"
+        spath = a.fmm_vs_cmm / (a.spectra_sky or sky) / "spectra.npz"
         if not spath.is_file():
             raise SystemExit(f"{spath}: run validation/fmm_vs_cmm.py --skies {sky} first")
         sp = load_npz(spath)
@@ -97,7 +101,8 @@ def main():
             rms = _qu_rms(seen)
             r = fc.noiseless_r(c, a.out / sky, sp, [np.asarray(f["cmb"])])[0]
             beta = np.asarray(f["beta_d"], float)
-            row = dict(sky=sky, mode=mode, r_noiseless=r, r_input_cmb=r_input,
+            row = dict(sky=sky, mode=mode, spectra_sky=a.spectra_sky or sky,
+                       r_noiseless=r, r_input_cmb=r_input,
                        r_shift=r - r_input,
                        cmb_residual_rms_qu=rms(res).tolist(), cmb_rms_qu=rms(cmb_true).tolist(),
                        beta_d=None if beta.ndim == 0 and np.isnan(beta) else
