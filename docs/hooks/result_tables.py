@@ -340,6 +340,31 @@ def fmm_vs_cmm() -> str:
     return "\n".join([note, ""] + _table(header, body))
 
 
+def cmm_dust_models() -> str:
+    """Constant β_d, a β_d map and the blind column on scan skies, noiseless
+    (``validation/results/cmm_dust_models_small.json``, validation/cmm_dust_models.py)."""
+    d = _load(VALID / "cmm_dust_models_small.json")
+    body = []
+    for r in d["rows"]:
+        beta = r["beta_d"]
+        if r["mode"] == "beta-map":
+            vals = [b for b in beta if b is not None]
+            beta = f"{min(vals):.3f}–{max(vals):.3f} ({len(vals)} regions)"
+        elif beta is None:
+            beta = "-"
+        else:
+            beta = f"{beta:.4f}"
+        res, rms = r["cmb_residual_rms_qu"], r["cmb_rms_qu"]
+        body.append([r["sky"], r["mode"], f"{r['r_shift']:+.5f}",
+                     f"{res[0]:.3f} / {res[1]:.3f} ({100 * res[0] / rms[0]:.0f} %)", beta,
+                     f"{r['trials']} / {r['pcg_iterations']}", f"{r['seconds']:.0f}"])
+    header = ["sky", "fit", "shift of r (noiseless)", "CMB Q / U residual [µK] (of RMS)",
+              "β_d", "trials / PCG it.", "s"]
+    return "\n".join([f"nside_beta {d['nside_beta']}, PCG to {_tol(d['fit_tol'])} "
+                      "(`validation/results/cmm_dust_models_small.json`)", ""]
+                     + _table(header, body))
+
+
 def configuration() -> str:
     return config_reference.markdown()
 
@@ -354,6 +379,8 @@ if (VALID / "scan_full.json").is_file():
     TABLES["scan-full"] = scan_full
 if (VALID / "fmm_vs_cmm_small.json").is_file():
     TABLES["fmm-vs-cmm"] = fmm_vs_cmm
+if (VALID / "cmm_dust_models_small.json").is_file():
+    TABLES["cmm-dust-models"] = cmm_dust_models
 
 
 def render(name: str) -> str:
