@@ -1,4 +1,5 @@
-"""Component map-making (CMM) with a dust spectral index constant over the patch.
+"""Component map-making (CMM): the system of the focal planes and the fit of one dust
+spectral index over the patch.
 
 Data model of each focal plane (spec 3-4 with a mixing matrix):
 
@@ -7,8 +8,10 @@ Data model of each focal plane (spec 3-4 with a mixing matrix):
 s (ncomp, 3, npix) the component maps [µK_CMB at their reference frequencies], W_β the
 mixing matrix of :func:`~qubic_cl.cmm.mixing.mixing_matrix` (CMB column 1, dust column
 the MBB ratio at β), d (ndet, nsamp) [W], n Gaussian with the inverse covariance N⁻¹ of
-the FMM (:class:`~qubic_cl.operators.invn.InvN`). QUBIC alone: the unknowns are the
-pixels its peaks reach and nothing constrains the sky outside them (no Planck data yet).
+the FMM (:class:`~qubic_cl.operators.invn.InvN`). The unknowns are the pixels the peaks
+reach; external (Planck-like) maps, when given, constrain them too
+(:mod:`qubic_cl.cmm.external`). A β_d map and the blind column are fitted by
+:mod:`qubic_cl.cmm.fits`; this module's own fit is that of one β_d:
 
 * At fixed β the component maps solve (Σ_bands H_βᵀ N⁻¹ H_β) s = Σ_bands H_βᵀ N⁻¹ d by PCG
   (:func:`~qubic_cl.mapmaking.pcg.pcg`), preconditioned by the inverses of the exact
