@@ -54,11 +54,10 @@ from ..mapmaking.system import inverse_noise
 from ..operators.acquisition import Acquisition
 from ..plots import plot_beta_history, plot_maps
 from ..scanning import patch_summary
-from ..simulation import load_simulation
 from ..sky.model import cmb_from_config, foreground_templates, sky_at
 from ..sky.seds import NU0_DUST
 from .cmm_files import CHECKPOINT, PRODUCT_FILES, OuterSteps, write_cmm
-from .products import Product, ProductExistsError
+from .products import Product, ProductExistsError, load_finished_simulation
 
 __all__ = ["CMMResult", "check_cmm", "cmm_plan", "make_cmm", "true_components"]
 
@@ -235,13 +234,7 @@ class _Prepared:
 def _prepare(cfg, source, out, force: bool) -> _Prepared:
     """Every check of a run, in order, writing nothing."""
     check_cmm(cfg)
-    source = Path(cfg.output if source is None else source)
-    busy = folders.holder(source, others_only=True)
-    if busy is not None:
-        raise folders.FolderBusyError(f"{source} is being written by another run "
-                                      f"({busy.get('command', '?')}, pid {busy.get('pid')})")
-    data = load_simulation(source, bands=cfg.bands.bands)
-    data.check_config(cfg)
+    source, data = load_finished_simulation(cfg, source)
     _check_sky(cfg, data, source)
     out = Path(cfg.output) / "cmm" if out is None else Path(out)
     if out.exists() and not out.is_dir():

@@ -34,8 +34,8 @@ from .planning import batch_size, format_bytes, pcg_iteration_seconds
 from .reconstruction_spectra import PRODUCT_FILES as SPECTRA_FILES
 from .reconstruction_spectra import reconstruction_spectra
 
-__all__ = ["Product", "ProductExistsError", "make_reconstruction", "make_simulation",
-           "make_spectra", "simulation_plan"]
+__all__ = ["Product", "ProductExistsError", "load_finished_simulation", "make_reconstruction",
+           "make_simulation", "make_spectra", "simulation_plan"]
 
 
 class ProductExistsError(UserError, ValueError):
@@ -135,6 +135,20 @@ def make_simulation(cfg, out=None, force: bool = False, progress: bool = True, l
     return Product(sim, written, time.perf_counter() - t0, removed)
 
 
+def load_finished_simulation(cfg, source=None):
+    """(folder, SimulationData) of the simulation in ``source`` (default ``cfg.output``),
+    refused (FolderBusyError) while another run writes it, and checked against ``cfg``
+    (``SimulationData.check_config``): the input of the stages made from a simulation."""
+    source = Path(cfg.output if source is None else source)
+    busy = folders.holder(source, others_only=True)
+    if busy is not None:
+        raise folders.FolderBusyError(f"{source} is being written by another run "
+                                      f"({busy.get('command', '?')}, pid {busy.get('pid')})")
+    data = load_simulation(source, bands=cfg.bands.bands)
+    data.check_config(cfg)
+    return source, data
+
+
 def make_reconstruction(cfg, source=None, out=None, force: bool = False,
                         progress: bool = True, heartbeat=None, ignore_memory: bool = False,
                         log=print, command: str = "qubic-cl reconstruct") -> Product:
@@ -146,13 +160,7 @@ def make_reconstruction(cfg, source=None, out=None, force: bool = False,
     reconstruction is computed, its PCG checkpoint before the solve); one holding an
     interrupted reconstruction's PCG checkpoint is resumed from it (the checkpoint is
     removed once the files are written)."""
-    source = Path(cfg.output if source is None else source)
-    busy = folders.holder(source, others_only=True)
-    if busy is not None:
-        raise folders.FolderBusyError(f"{source} is being written by another run "
-                                      f"({busy.get('command', '?')}, pid {busy.get('pid')})")
-    data = load_simulation(source, bands=cfg.bands.bands)
-    data.check_config(cfg)
+    source, data = load_finished_simulation(cfg, source)
     if not ignore_memory:
         check_memory(sum(estimate_memory(cfg, data.pointing.nsamp).values()),
                      "the reconstruction")

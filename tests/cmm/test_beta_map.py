@@ -1,24 +1,20 @@
 """Component map-making with many mixing parameters, on noiseless data of one 150 GHz
 focal plane: β_d per pixel of a low-resolution map (nside_beta 2) and the blind dust
 column. Real kernels on the default OpenCL device (PoCL on CI), nside 16, 31 detectors,
-200 samples, 4 sub-frequencies, float64 (the test case of test_component_solver.py).
+200 samples, 4 sub-frequencies, float64 (the test case of tests/cmm_case.py).
 
 The data are the per-sub-frequency FMM acquisition applied to the mixed sky, made by
 the host mixing E of the true β_d map (PixelMixing), or with a dust column no MBB
 describes (blind)."""
+import cmm_case
 import numpy as np
 import pytest
+from cmm_case import NSIDE, SIGMA, SUB, relative_residual
 
 from qubic_cl.cmm import ComponentMapMaker, component_blocks, mixing_matrix
 from qubic_cl.cmm.spatial import PixelMixing, beta_regions, check_nside_beta, mixing_regions
-from qubic_cl.instrument.bands import sub_bands
-from qubic_cl.instrument.instrument import QubicInstrument
-from qubic_cl.operators.acquisition import Acquisition, polychromatic_acquisition
-from qubic_cl.pointing import Pointing
-from qubic_cl.sky import cmb_map, dust_template
 
-NSIDE, NSIDE_BETA, SIGMA = 16, 2, 1e-17
-SUB = sub_bands(150, 4)
+NSIDE_BETA = 2
 NREG = 12 * NSIDE_BETA ** 2
 #: the true β_d map: 1.54 ± 0.1, one value per region
 BETA_MAP = 1.54 + 0.1 * np.random.default_rng(0).uniform(-1, 1, NREG)
@@ -26,15 +22,8 @@ BETA_MAP = 1.54 + 0.1 * np.random.default_rng(0).uniform(-1, 1, NREG)
 
 @pytest.fixture(scope="module")
 def geometry():
-    inst = QubicInstrument(150, detectors=slice(0, 992, 32))            # 31 detectors
-    pointing = Pointing.random(200, seed=7)
-    s_true = np.stack([cmb_map(NSIDE, seed=1), dust_template(NSIDE, seed=2)])
-    Hj = polychromatic_acquisition(inst, pointing, NSIDE, SUB, per_subfrequency_maps=True,
-                                   dtype=np.float64)
-    acq = Acquisition(inst, pointing, NSIDE, SUB.nu, SUB.dnu, mixing=mixing_matrix(SUB.nu, 2.0),
-                      dtype=np.float64)
-    cov = acq.coverage()
-    return inst, acq, Hj, s_true, cov > 0.5 * cov.max()
+    c = cmm_case.case()
+    return c.inst, c.acq, c.Hj, c.s_true, c.good
 
 
 @pytest.fixture(scope="module")
@@ -43,11 +32,6 @@ def case(geometry):
     E = PixelMixing(beta_regions(NSIDE, NSIDE_BETA), mixing_regions(SUB.nu, BETA_MAP))
     mm = ComponentMapMaker(acq, Hj(E(s_true)), np.full(inst.ndet, SIGMA))
     return mm, s_true, good
-
-
-def relative_residual(maps, s_true, good):
-    res = (maps - s_true)[..., good]
-    return np.sqrt((res ** 2).mean(-1) / (s_true[..., good] ** 2).mean(-1))
 
 
 def test_regions_are_the_healpix_parents():

@@ -1,22 +1,19 @@
 """The constant-β_d fit with noise: unbiased, with the scatter its Fisher information
-predicts. The test case of test_component_solver.py (one 150 GHz focal plane of 31
+predicts. The test case of tests/cmm_case.py (one 150 GHz focal plane of 31
 detectors, 200 samples, 4 sub-frequencies, nside 16, float64), white noise.
 
 The Fisher information of β_d with the component maps profiled out is the curvature of
 the noiseless profile χ² (χ²_prof(β* + δ) = δ² F, χ²_prof(β*) = 0): σ_F = δ/√χ²_prof.
 The noise level is set so that σ_F = 0.02 (σ_F ∝ σ). validation/cmm_noise.py runs the
 same with 30 realisations (validation/results/cmm_noise.json)."""
+import cmm_case
 import numpy as np
 import pytest
+from cmm_case import BETA, SUB
 
 from qubic_cl.cmm import ComponentMapMaker, mixing_matrix
-from qubic_cl.instrument.bands import sub_bands
-from qubic_cl.instrument.instrument import QubicInstrument
-from qubic_cl.operators.acquisition import Acquisition, polychromatic_acquisition
-from qubic_cl.pointing import Pointing
-from qubic_cl.sky import cmb_map, dust_template
 
-NSIDE, BETA, NREAL = 16, 1.54, 8
+NREAL = 8
 
 
 def fisher_sigma(acq, tod, sigma, delta=1e-3):
@@ -30,15 +27,8 @@ def test_beta_scatter_is_the_fisher_sigma():
     """8 realisations: the mean within 3 σ_F/√8 of the truth, and the standard deviation
     inside the 99 % range of a sample of 8 from a Gaussian of σ_F ([0.38, 1.70] σ_F,
     χ² with 7 degrees of freedom). Seeds fixed: the numbers are those of every run."""
-    sb = sub_bands(150, 4)
-    inst = QubicInstrument(150, detectors=slice(0, 992, 32))
-    pointing = Pointing.random(200, seed=7)
-    s_true = np.stack([cmb_map(NSIDE, seed=1), dust_template(NSIDE, seed=2)])
-    Hj = polychromatic_acquisition(inst, pointing, NSIDE, sb, per_subfrequency_maps=True,
-                                   dtype=np.float64)
-    tod = Hj(np.einsum("jc,csp->jsp", mixing_matrix(sb.nu, BETA), s_true))
-    acq = Acquisition(inst, pointing, NSIDE, sb.nu, sb.dnu, mixing=mixing_matrix(sb.nu, BETA),
-                      dtype=np.float64)
+    c = cmm_case.case()
+    acq, tod = c.acq, c.tod(mixing_matrix(SUB.nu, BETA))
     sigma = 1e-17 * 0.02 / fisher_sigma(acq, tod, 1e-17)
     sigma_f = fisher_sigma(acq, tod, sigma)
     rng = np.random.default_rng(0)

@@ -8,42 +8,21 @@ The data are made by the per-sub-frequency FMM acquisition applied to the mixed 
 frequency skies Σ_c W[j, c] s_c, not by the mixing acquisition the solver uses. 6200
 samples for 2 × 3 × 292 unknowns (the pixels some peak reaches): fewer samples than
 unknowns would let every β fit the data exactly (χ² = 0 at any β)."""
+import cmm_case
 import numpy as np
 import pytest
+from cmm_case import BETA, NSIDE, SIGMA, SUB, relative_residual
 
 from qubic_cl.cmm import ComponentMapMaker, mixing_matrix
-from qubic_cl.instrument.bands import sub_bands
-from qubic_cl.instrument.instrument import QubicInstrument
-from qubic_cl.operators.acquisition import Acquisition, polychromatic_acquisition
-from qubic_cl.pointing import Pointing
-from qubic_cl.sky import cmb_map, dust_template
-
-NSIDE, BETA = 16, 1.54
-SUB = sub_bands(150, 4)
-SIGMA = 1e-17                       # W per sample; noiseless data, N⁻¹ = 1/σ²
+from qubic_cl.operators.acquisition import Acquisition
 
 
 @pytest.fixture(scope="module")
 def case():
-    inst = QubicInstrument(150, detectors=slice(0, 992, 32))            # 31 detectors
-    pointing = Pointing.random(200, seed=7)
-    s_true = np.stack([cmb_map(NSIDE, seed=1), dust_template(NSIDE, seed=2)])
-    W = mixing_matrix(SUB.nu, BETA)
-    Hj = polychromatic_acquisition(inst, pointing, NSIDE, SUB, per_subfrequency_maps=True,
-                                   dtype=np.float64)
-    tod = Hj(np.einsum("jc,csp->jsp", W, s_true))
-    acq = Acquisition(inst, pointing, NSIDE, SUB.nu, SUB.dnu, mixing=mixing_matrix(SUB.nu, 2.0),
-                      dtype=np.float64)
-    mm = ComponentMapMaker(acq, tod, np.full(inst.ndet, SIGMA))
-    cov = acq.coverage()
-    good = cov > 0.5 * cov.max()           # the well-covered pixels (39 of 292 here)
-    return mm, s_true, tod, good
-
-
-def relative_residual(maps, s_true, good):
-    """(ncomp, 3) RMS of maps − truth over the truth's RMS, on the ``good`` pixels."""
-    res = (maps - s_true)[..., good]
-    return np.sqrt((res ** 2).mean(-1) / (s_true[..., good] ** 2).mean(-1))
+    c = cmm_case.case()
+    tod = c.tod(mixing_matrix(SUB.nu, BETA))
+    mm = ComponentMapMaker(c.acq, tod, np.full(c.inst.ndet, SIGMA))
+    return mm, c.s_true, tod, c.good          # good: the well-covered pixels (39 of 292)
 
 
 def test_fixed_beta_reproduces_the_components(case):

@@ -8,23 +8,19 @@ patch (coverage > 0.2 max) and zero inside, without noise; their σ are the Plan
 × 100 (``LEVEL``), which keeps the external weights per pixel near this tiny QUBIC's
 (~1e-4 µK⁻² per pixel: 6200 samples): at the Planck depths they would outweigh QUBIC by
 1e5 and the PCG's relative residual ‖b − A x‖/‖b‖ would measure the edges only."""
+import cmm_case
 import numpy as np
 import pytest
+from cmm_case import BETA, NSIDE, SIGMA, SUB, relative_residual
 
 from qubic_cl.cmm import ComponentMapMaker, mixing_matrix
 from qubic_cl.cmm.external import ExternalChannel, ExternalTerm
 from qubic_cl.cmm.spatial import beta_regions
-from qubic_cl.instrument.bands import sub_bands
-from qubic_cl.instrument.instrument import QubicInstrument
 from qubic_cl.instrument.planck import planck_sigma
 from qubic_cl.mapmaking.blocks import coupled_to_full
 from qubic_cl.mapmaking.problem import PixelSet
-from qubic_cl.operators.acquisition import Acquisition, polychromatic_acquisition
-from qubic_cl.pointing import Pointing
-from qubic_cl.sky import cmb_map, dust_template
 
-NSIDE, BETA, SIGMA, LEVEL = 16, 1.54, 1e-17, 100.0
-SUB = sub_bands(150, 4)
+LEVEL = 100.0
 CHANNELS = (143, 217, 353)
 
 
@@ -40,16 +36,8 @@ def channels(s_true, outside, beta=BETA):
 
 @pytest.fixture(scope="module")
 def case():
-    inst = QubicInstrument(150, detectors=slice(0, 992, 32))
-    pointing = Pointing.random(200, seed=7)
-    s_true = np.stack([cmb_map(NSIDE, seed=1), dust_template(NSIDE, seed=2)])
-    Hj = polychromatic_acquisition(inst, pointing, NSIDE, SUB, per_subfrequency_maps=True,
-                                   dtype=np.float64)
-    acq = Acquisition(inst, pointing, NSIDE, SUB.nu, SUB.dnu, mixing=mixing_matrix(SUB.nu, 2.0),
-                      dtype=np.float64)
-    cov = acq.coverage()
-    patch = cov > 0.2 * cov.max()
-    return inst, acq, Hj, s_true, patch, cov > 0.5 * cov.max()
+    c = cmm_case.case()
+    return c.inst, c.acq, c.Hj, c.s_true, c.patch, c.good
 
 
 def test_external_term_is_the_explicit_sum():
@@ -118,8 +106,7 @@ def test_external_data_regularise_the_edges(case):
     assert ext.nsamples == alone.nsamples + 3 * 3 * edge.sum()
 
     def rel(maps, sel):
-        r = (maps - s_true)[..., sel]
-        return np.sqrt((r ** 2).mean(-1) / (s_true[..., sel] ** 2).mean(-1))
+        return relative_residual(maps, s_true, sel)
 
     a, b = alone.solve(BETA), ext.solve(BETA)
     assert b.pcg.converged and b.pcg.niter < a.pcg.niter / 3
